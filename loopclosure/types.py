@@ -1,0 +1,32 @@
+"""Result types shared by descriptors, the index and the SLAM loop."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class LocalMap:
+    """A keyframe's dense local map, in the keyframe's sensor frame.
+
+    points: (N,3) float64 metres; labels: (N,) uint32 SemanticKITTI ids or None.
+    """
+
+    points: np.ndarray
+    labels: np.ndarray | None = None
+
+
+@dataclass
+class LoopCandidate:
+    """A proposed revisit: keyframe `query` looks like older keyframe `match`.
+
+    distance: descriptor distance (smaller is more similar).
+    yaw: estimated heading of the query sensor in the match sensor frame, radians, or None
+        when the descriptor does not estimate it.
+    """
+
+    query: int
+    match: int
+    distance: float
+    yaw: float | None = None

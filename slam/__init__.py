@@ -1,0 +1,6 @@
+"""pse-slam: LiDAR pose-graph SLAM back-end with verified loop closure."""
+import logging
+
+__version__ = "0.1.0"
+
+logging.getLogger(__name__).addHandler(logging.NullHandler())

@@ -1,0 +1,71 @@
+"""The typed dataset interface every reader implements."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass
+class Frame:
+    """One LiDAR scan.
+
+    points: (N,3) float64, metres, in the sensor frame (Velodyne frame for KITTI).
+    timestamps: (N,) float64 per-point times normalised to [0, 1] within the sweep, or None.
+    labels: (N,) uint32 SemanticKITTI class ids (lower 16 bits of the .label word), or None.
+    stamp: scan time in seconds since the sequence start (or absolute), or None.
+    """
+
+    index: int
+    points: np.ndarray
+    timestamps: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    stamp: float | None = None
+
+
+@runtime_checkable
+class Dataset(Protocol):
+    """A sequence of scans, with optional ground truth.
+
+    gt_poses: (N,4,4) ground-truth poses of the *sensor* frame in the world, or None.
+    to_gt_frame(poses): maps (N,4,4) sensor-frame poses to the frame ground truth is published in
+        (the left camera for KITTI: Tr @ T @ inv(Tr)); identity for formats whose ground truth is
+        the sensor itself. Writers use it so output files line up with the dataset's ground truth.
+    __getitem__ raises slam.errors.BadScanError for an unusable scan (the file named).
+    """
+
+    name: str
+    gt_poses: np.ndarray | None
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> Frame: ...
+
+    def stamps(self) -> np.ndarray | None: ...
+
+    def to_gt_frame(self, poses: np.ndarray) -> np.ndarray: ...
+
+
+def iterate(dataset: Dataset) -> Iterator[Frame]:
+    """Frames in order."""
+    for i in range(len(dataset)):
+        yield dataset[i]
+
+
+def check_points(points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a scan: returns ((M,3) float64 finite points, (N,) bool mask of the rows kept).
+
+    Apply the mask to labels/timestamps too. Raises BadScanError naming `source` when the array
+    has the wrong shape or no finite point remains (empty, all NaN/inf). Points farther than
+    1e5 m are treated as corrupt and dropped as well.
+    """
+    from slam.errors import BadScanError
+
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise BadScanError(source, f"expected an (N,3+) point array, got shape {points.shape}")
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    keep = np.isfinite(xyz).all(axis=1) & (np.abs(xyz) < 1e5).all(axis=1)
+    if not keep.any():
+        raise BadScanError(source, "scan has no usable points (empty, or all NaN/inf/huge)")
+    return xyz[keep], keep

@@ -1,0 +1,96 @@
+"""SE(3) helpers on 4x4 numpy arrays. A leaf module: imports nothing of ours."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of one (4,4) or a stack (N,4,4) of rigid transforms."""
+    R = T[..., :3, :3]
+    t = T[..., :3, 3:]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3:] = -Rt @ t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def make(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
+    """A (4,4) transform from a (3,3) rotation and a (3,) translation."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = t
+    return T
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """(3,3) rotation about +z by yaw radians."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4,4) transform to (N,3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle in radians of a (3,3) rotation."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) of inv(T_a) @ T_b."""
+    E = inv(T_a) @ T_b
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(rotation_angle(E[:3, :3])))
+
+
+def yaw_of(T: np.ndarray) -> float:
+    """Heading (rotation about z) of a transform, radians."""
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+def to_xyz_quat(T: np.ndarray) -> np.ndarray:
+    """(7,) x y z qx qy qz qw of a (4,4) transform."""
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # scalar last
+    return np.concatenate([T[:3, 3], q])
+
+
+def from_xyz_quat(v: np.ndarray) -> np.ndarray:
+    """(4,4) transform from x y z qx qy qz qw (scalar last)."""
+    v = np.asarray(v, dtype=float)
+    return make(Rotation.from_quat(v[3:7]).as_matrix(), v[:3])
+
+
+def to_kitti_rows(poses: np.ndarray) -> np.ndarray:
+    """(N,12) KITTI rows (first three rows of each 4x4, row-major) from (N,4,4)."""
+    return np.asarray(poses)[:, :3, :4].reshape(-1, 12)
+
+
+def from_kitti_rows(rows: np.ndarray) -> np.ndarray:
+    """(N,4,4) poses from (N,12) KITTI rows."""
+    rows = np.asarray(rows, dtype=float).reshape(-1, 12)
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :4] = rows.reshape(-1, 3, 4)
+    return T
+
+
+def change_frame(poses: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
+    """Express poses of frame a in frame b: T_b = inv(T_a_b) @ T_a @ T_a_b (e.g. KITTI cam -> velodyne with Tr)."""
+    return inv(T_a_b) @ poses @ T_a_b
+
+
+def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, alphas: np.ndarray) -> np.ndarray:
+    """(K,4,4) poses between T_a (alpha 0) and T_b (alpha 1): slerp on rotation, linear on translation."""
+    from scipy.spatial.transform import Slerp
+
+    rots = Rotation.from_matrix(np.stack([T_a[:3, :3], T_b[:3, :3]]))
+    R = Slerp([0.0, 1.0], rots)(np.clip(alphas, 0.0, 1.0)).as_matrix()
+    out = np.tile(np.eye(4), (len(alphas), 1, 1))
+    out[:, :3, :3] = R
+    out[:, :3, 3] = (1 - alphas)[:, None] * T_a[:3, 3] + alphas[:, None] * T_b[:3, 3]
+    return out
