@@ -94,3 +94,19 @@ def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, alphas: np.ndarray) -> n
     out[:, :3, :3] = R
     out[:, :3, 3] = (1 - alphas)[:, None] * T_a[:3, 3] + alphas[:, None] * T_b[:3, 3]
     return out
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | None) -> tuple:
+    """Keep the first point of every occupied voxel of edge `voxel` (m).
+
+    Returns (points_kept, *extras_kept, kept_indices); `extras` are per-point arrays (or None)
+    filtered the same way.
+    """
+    if len(points) == 0:
+        return (points, *extras, np.zeros(0, dtype=np.int64))
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, idx = np.unique(flat, return_index=True)
+    return (points[idx], *(None if e is None else e[idx] for e in extras), idx)

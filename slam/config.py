@@ -1,0 +1,130 @@
+"""Typed configuration: pydantic sections under one root, loaded from YAML, unknown keys rejected."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from slam.errors import ConfigError
+
+
+class Section(BaseModel):
+    """Base of every section: a typo anywhere in the YAML is an error, never silently dropped."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DataConfig(Section):
+    max_range: float = Field(100.0, gt=0, description="points farther than this (m) are ignored")
+    min_range: float = Field(2.0, ge=0, description="points nearer than this (m) are ignored (the car itself)")
+    deskew: bool = Field(True, description="motion-compensate scans when the format has per-point times")
+    scan_rate_hz: float = Field(10.0, gt=0, description="assumed rate when the dataset has no timestamps")
+
+
+class OdometryConfig(Section):
+    voxel_size: float | None = Field(None, description="KISS-ICP map voxel (m); default max_range/100")
+    max_points_per_voxel: int = 20
+    initial_threshold: float = 2.0
+    min_motion_th: float = 0.1
+    max_num_iterations: int = 500
+    convergence_criterion: float = 1e-4
+    max_num_threads: int = 0
+
+
+class KeyframeConfig(Section):
+    distance_m: float = Field(2.0, gt=0, description="new keyframe after travelling this far")
+    angle_deg: float = Field(20.0, gt=0, description="... or after turning this much")
+
+
+class LocalMapConfig(Section):
+    kind: Literal["accumulate", "scan"] = "accumulate"
+    window_m: float = Field(20.0, ge=0, description="scans from this much travel before the keyframe")
+    max_scans: int = Field(40, ge=1, description="at most this many scans per local map")
+    voxel_size: float = Field(0.3, gt=0, description="voxel downsampling of the local map (m)")
+    max_range: float = Field(60.0, gt=0, description="crop radius around the keyframe (m)")
+
+
+class ScanContextConfig(Section):
+    num_rings: int = 20
+    num_sectors: int = 60
+    max_range: float = 80.0
+    lidar_height: float = 1.73
+
+
+class LoopClosureConfig(Section):
+    enabled: bool = True
+    descriptor: str = "scan-context"
+    scan_context: ScanContextConfig = ScanContextConfig()
+    num_candidates: int = Field(10, ge=1, description="nearest keys re-ranked by the full distance")
+    max_verifications: int = Field(2, ge=1, description="best candidates per query sent to ICP")
+    max_descriptor_distance: float = Field(0.45, gt=0, description="candidates farther are not verified")
+    exclusion_seconds: float = Field(30.0, ge=0, description="only entries older than this are searched")
+    exclusion_keyframes: int = Field(50, ge=0, description="... and not within this many recent keyframes")
+
+
+class VerificationConfig(Section):
+    voxel_size: float = Field(0.5, gt=0, description="ICP input downsampling (m)")
+    max_correspondence_distance: float = Field(2.0, gt=0, description="ICP correspondence gate (m)")
+    inlier_distance: float = Field(0.5, gt=0, description="a point within this (m) of the other map is an inlier")
+    min_fitness: float = Field(0.5, ge=0, le=1, description="accept only above this inlier fraction")
+    max_rmse: float = Field(0.25, gt=0, description="accept only below this inlier RMSE (m)")
+    min_overlap: float = Field(0.4, ge=0, le=1, description="accept only above this voxel overlap")
+    overlap_voxel: float = Field(1.0, gt=0, description="voxel size of the overlap test (m)")
+    num_threads: int = 2
+
+
+class PoseGraphConfig(Section):
+    odom_trans_sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per keyframe step (floor)")
+    odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="... plus this much per metre travelled")
+    odom_rot_sigma_deg: float = Field(0.2, gt=0, description="odometry rotation sigma per step (floor)")
+    odom_rot_sigma_deg_per_m: float = Field(0.1, ge=0, description="... plus this much per metre travelled")
+    loop_min_trans_sigma_m: float = Field(0.05, gt=0, description="loop information capped at this sigma")
+    loop_min_rot_sigma_deg: float = Field(0.5, gt=0)
+    robust_kernel: Literal["cauchy", "huber", "tukey", "geman-mcclure"] = "cauchy"
+    kernel_width: float = Field(3.0, gt=0, description="robust kernel width in whitened (sigma) units")
+    extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")
+
+
+class OutputConfig(Section):
+    flush_every_keyframes: int = Field(50, ge=1, description="rewrite pose files this often during a run")
+
+
+class SlamConfig(Section):
+    data: DataConfig = DataConfig()
+    odometry: OdometryConfig = OdometryConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+    local_map: LocalMapConfig = LocalMapConfig()
+    loop_closure: LoopClosureConfig = LoopClosureConfig()
+    verification: VerificationConfig = VerificationConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
+    output: OutputConfig = OutputConfig()
+
+
+def load_config(path: Path | None = None, **overrides: dict) -> SlamConfig:
+    """Defaults, updated from a YAML file, then from section overrides (e.g. loop_closure={...})."""
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML ({e})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+    for section, values in overrides.items():
+        data.setdefault(section, {}).update(values)
+    try:
+        return SlamConfig.model_validate(data)
+    except ValidationError as e:
+        where = f"{path}: " if path else ""
+        problems = "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())
+        raise ConfigError(f"{where}invalid config ({problems})") from None
+
+
+def dump_config(config: SlamConfig) -> str:
+    """The config as YAML (what `pse-slam dump-config` prints and the runner writes)."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
