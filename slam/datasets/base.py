@@ -69,3 +69,19 @@ def check_points(points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarra
     if not keep.any():
         raise BadScanError(source, "scan has no usable points (empty, or all NaN/inf/huge)")
     return xyz[keep], keep
+
+
+def normalise_times(times: np.ndarray) -> np.ndarray:
+    """Per-point times (any unit, any offset) mapped linearly to [0, 1] float64 within the sweep.
+
+    A constant or non-finite-only array maps to zeros; non-finite entries map to 0.
+    """
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    finite = np.isfinite(t)
+    if not finite.any():
+        return np.zeros_like(t)
+    lo, hi = t[finite].min(), t[finite].max()
+    out = np.zeros_like(t)
+    if hi > lo:
+        out[finite] = (t[finite] - lo) / (hi - lo)
+    return out
