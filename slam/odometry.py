@@ -49,8 +49,9 @@ class KissOdometry:
     def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
         """Register one scan ((N,3) sensor frame, optional (N,) times in [0,1])."""
         delta = self._kiss.last_delta
-        stamps = timestamps if (timestamps is not None and self._deskew) else np.zeros(len(points))
+        # An empty array tells KISS-ICP "no per-point times": it then skips deskewing.
+        stamps = timestamps if (timestamps is not None and self._deskew) else np.array([])
         self._kiss.register_frame(points, stamps)
         sigma = float(self._kiss.adaptive_threshold.get_threshold())
-        deskewed = points if timestamps is None or not self._deskew else self._deskewer.preprocess(points, stamps, delta)
+        deskewed = points if stamps.size == 0 else self._deskewer.preprocess(points, stamps, delta)
         return OdometryResult(self._kiss.last_pose.copy(), deskewed, sigma)

@@ -13,7 +13,6 @@ from slam.datasets.base import Dataset
 from slam.datasets.poses_io import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
 from slam.errors import BadScanError, ConfigError, DataError
 
-REAL = Path(os.environ.get("PSE_SLAM_REAL_DATA", Path(__file__).resolve().parents[2] / "shared/data/real"))
 RNG = np.random.default_rng(7)
 # A non-trivial Tr (Velodyne -> camera): KITTI-like axis swap plus an offset.
 TR = geometry.make(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]) @ geometry.rot_z(0.1),
@@ -301,20 +300,8 @@ def test_pose_files_round_trip_and_errors(tmp_path: Path) -> None:
         read_tum_poses(tmp_path / "bad2.txt")
 
 
-def test_real_kitti00_scans(tmp_path: Path) -> None:
-    frames = REAL / "kitti00_frames" / "velodyne"
-    calib = REAL / "kitti_poses" / "calib_Tr_velo_to_cam.txt"
-    if not frames.is_dir() or not calib.is_file():
-        pytest.skip(f"real KITTI 00 data absent ({REAL}; set PSE_SLAM_REAL_DATA)")
-    seq = tmp_path / "sequences" / "00"
-    (seq / "velodyne").mkdir(parents=True)
-    for scan in sorted(frames.glob("*.bin")):
-        (seq / "velodyne" / scan.name).symlink_to(scan)
-    tr_line = next(line for line in calib.read_text().splitlines() if line.startswith("00 "))
-    (seq / "calib.txt").write_text("Tr: " + tr_line[3:] + "\n")
-    gt_lines = (REAL / "kitti_poses" / "00.txt").read_text().splitlines()
-    (tmp_path / "poses").mkdir()
-    (tmp_path / "poses" / "00.txt").write_text("\n".join(gt_lines[i] for i in (0, 1, 2, 3, 4, 5, 15)) + "\n")
+def test_real_kitti00_scans(real_kitti00: Path) -> None:
+    tmp_path = real_kitti00
     ds = get_dataset("kitti", tmp_path, sequence="00")
     assert len(ds) == 7
     counts = [len(ds[i].points) for i in range(7)]

@@ -1,0 +1,31 @@
+"""KISS-ICP odometry over the real KITTI 00 frames 0-5 (skipped when the shared data is absent).
+
+These scans are not motion-compensated and KITTI has no per-point times, so the estimate is
+compared loosely: KISS-ICP starts from a zero-velocity prior and is short by ~16% over the first
+five frames (measured: 0.72 m end-point error after 4.3 m of travel).
+"""
+import numpy as np
+
+from slam import geometry
+from slam.config import SlamConfig
+from slam.datasets import get_dataset
+from slam.odometry import KissOdometry
+
+
+def test_kiss_icp_on_real_kitti00(real_kitti00):
+    ds = get_dataset("kitti", real_kitti00, sequence="00")
+    cfg = SlamConfig()
+    odometry = KissOdometry(cfg.data, cfg.odometry)
+    poses = [odometry.register(ds[i].points, ds[i].timestamps).T_world_scan for i in range(6)]
+    gt = geometry.inv(ds.gt_poses[0]) @ ds.gt_poses[:6]
+    travelled_gt = np.linalg.norm(gt[5][:3, 3])
+    travelled = np.linalg.norm(poses[5][:3, 3])
+    assert travelled_gt > 4.0
+    assert abs(travelled - travelled_gt) < 0.25 * travelled_gt
+    # Forward motion along the sensor's +x, heading within a few degrees of ground truth.
+    assert poses[5][0, 3] > 3.0
+    _, rot_err = geometry.pose_error(gt[5], poses[5])
+    assert rot_err < 3.0
+    # Each step moves forward by a plausible amount (car at ~8.6 m/s, 10 Hz).
+    steps = [np.linalg.norm((geometry.inv(poses[i]) @ poses[i + 1])[:3, 3]) for i in range(5)]
+    assert all(0.4 < s < 1.2 for s in steps)
