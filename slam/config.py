@@ -66,13 +66,24 @@ class LoopClosureConfig(Section):
 
 class VerificationConfig(Section):
     voxel_size: float = Field(0.5, gt=0, description="ICP input downsampling (m)")
-    max_correspondence_distance: float = Field(2.0, gt=0, description="ICP correspondence gate (m)")
+    max_correspondence_distance: float = Field(1.0, gt=0, description="final GICP correspondence gate (m)")
+    coarse_correspondence_distances: tuple[float, ...] = Field(
+        (5.0, 2.5), description="point-to-plane stages before GICP, to pull in drifted guesses (m)")
+    registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
+    coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
+    num_threads: int = Field(2, ge=1)
     inlier_distance: float = Field(0.5, gt=0, description="a point within this (m) of the other map is an inlier")
     min_fitness: float = Field(0.5, ge=0, le=1, description="accept only above this inlier fraction")
-    max_rmse: float = Field(0.25, gt=0, description="accept only below this inlier RMSE (m)")
-    min_overlap: float = Field(0.4, ge=0, le=1, description="accept only above this voxel overlap")
+    max_rmse: float = Field(0.35, gt=0, description="accept only below this inlier RMSE (m)")
+    min_overlap: float = Field(0.3, ge=0, le=1, description="accept only above this voxel overlap")
     overlap_voxel: float = Field(1.0, gt=0, description="voxel size of the overlap test (m)")
-    num_threads: int = 2
+    structure_max_normal_z: float = Field(0.7, gt=0, le=1, description="points with |normal z| below are structure")
+    min_structure_fitness: float = Field(0.4, ge=0, le=1, description="fitness of walls/poles alone; ground aligns anywhere")
+    min_points: int = Field(100, ge=1, description="maps with fewer points are rejected")
+    min_information: float = Field(1.0, gt=0, description="eigenvalue floor of the loop information")
+    max_information: float = Field(1e4, gt=0, description="eigenvalue cap of the loop information")
+    max_correction_m: float | None = Field(None, description="reject if ICP moved this far from its guess")
+    max_correction_deg: float | None = None
 
 
 class PoseGraphConfig(Section):
@@ -80,8 +91,6 @@ class PoseGraphConfig(Section):
     odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="... plus this much per metre travelled")
     odom_rot_sigma_deg: float = Field(0.2, gt=0, description="odometry rotation sigma per step (floor)")
     odom_rot_sigma_deg_per_m: float = Field(0.1, ge=0, description="... plus this much per metre travelled")
-    loop_min_trans_sigma_m: float = Field(0.05, gt=0, description="loop information capped at this sigma")
-    loop_min_rot_sigma_deg: float = Field(0.5, gt=0)
     robust_kernel: Literal["cauchy", "huber", "tukey", "geman-mcclure"] = "cauchy"
     kernel_width: float = Field(3.0, gt=0, description="robust kernel width in whitened (sigma) units")
     extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")

@@ -1,0 +1,8 @@
+"""Place descriptors behind one protocol and one registry.
+
+Importing this package imports every descriptor module so each one registers its name.
+"""
+from loopclosure.descriptors import scan_context  # noqa: F401  (registers "scan-context")
+from loopclosure.descriptors.base import Description, Descriptor, available, get_descriptor, register
+
+__all__ = ["Description", "Descriptor", "available", "get_descriptor", "register"]

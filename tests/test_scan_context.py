@@ -1,0 +1,100 @@
+"""Scan Context: yaw recovery sign, place discrimination, ring-key invariance."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from loopclosure.descriptors import available, get_descriptor
+from loopclosure.types import LocalMap
+from slam.geometry import inv, make, rot_z, transform_points
+
+
+def make_scene(seed: int, half_size: float = 50.0) -> np.ndarray:
+    """(N,3) world points: ground at z=-1.73, random boxes (buildings) and cylinders (poles)."""
+    rng = np.random.default_rng(seed)
+    g = np.arange(-half_size, half_size, 1.0)
+    gx, gy = np.meshgrid(g, g)
+    parts = [np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.73)])]
+    for _ in range(25):
+        c = rng.uniform(-half_size, half_size, 2)
+        size = rng.uniform([2, 2, 2], [10, 10, 12])
+        n = int(40 * size[:2].sum() * size[2] / 10)
+        u = rng.uniform(-0.5, 0.5, (n, 3)) * size
+        side = rng.integers(0, 4, n)  # snap one coordinate to a wall
+        u[side == 0, 0] = -size[0] / 2
+        u[side == 1, 0] = size[0] / 2
+        u[side == 2, 1] = -size[1] / 2
+        u[side == 3, 1] = size[1] / 2
+        parts.append(np.column_stack([u[:, 0] + c[0], u[:, 1] + c[1], u[:, 2] + size[2] / 2 - 1.73]))
+    for _ in range(20):
+        c, r, h = rng.uniform(-half_size, half_size, 2), rng.uniform(0.2, 0.5), rng.uniform(3, 7)
+        a, z = rng.uniform(0, 2 * np.pi, 200), rng.uniform(-1.73, h - 1.73, 200)
+        parts.append(np.column_stack([c[0] + r * np.cos(a), c[1] + r * np.sin(a), z]))
+    return np.concatenate(parts)
+
+
+def local_map(world: np.ndarray, T_world_sensor: np.ndarray, radius: float = 50.0) -> LocalMap:
+    """The scene seen from a sensor pose: points within `radius` m, in the sensor frame."""
+    pts = transform_points(inv(T_world_sensor), world)
+    return LocalMap(points=pts[np.hypot(pts[:, 0], pts[:, 1]) < radius])
+
+
+@pytest.fixture(scope="module")
+def scene() -> np.ndarray:
+    return make_scene(0)
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return get_descriptor("scan-context", max_range=50.0)
+
+
+def test_registered():
+    assert "scan-context" in available()
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 25.0, -40.0, 90.0, -120.0, 177.0, 180.0, -178.0])
+def test_yaw_recovered_with_sign(scene, sc, yaw_deg):
+    yaw = np.radians(yaw_deg)
+    match = sc.describe(local_map(scene, np.eye(4)))
+    query = sc.describe(local_map(scene, make(rot_z(yaw))))
+    dist, est = sc.distance(query, match)
+    err = np.angle(np.exp(1j * (est - yaw)))
+    assert abs(err) <= sc.sector_width + 1e-9, (yaw_deg, np.degrees(est))
+    assert dist < 0.25  # half-sector offsets blur the cells; a different place is > 0.5
+    # swapping the roles gives the opposite heading
+    _, back = sc.distance(match, query)
+    assert abs(np.angle(np.exp(1j * (back + yaw)))) <= sc.sector_width + 1e-9
+
+
+def test_same_place_nearer_than_other_place(scene, sc):
+    match = sc.describe(local_map(scene, np.eye(4)))
+    revisit = sc.describe(local_map(scene, make(rot_z(2.0), [0.7, -0.5, 0.0])))
+    d_same, yaw = sc.distance(revisit, match)
+    assert abs(yaw - 2.0) <= sc.sector_width
+    v_same = np.linalg.norm(revisit.vector - match.vector)
+    for seed in (1, 2, 3):
+        elsewhere = sc.describe(local_map(make_scene(seed), np.eye(4)))
+        d_other, _ = sc.distance(elsewhere, match)
+        assert d_same < 0.3 < 0.5 < d_other
+        # the yaw-invariant vector ranks them the same way
+        assert v_same < np.linalg.norm(elsewhere.vector - match.vector)
+
+
+def test_ring_key_and_vector_rotation_invariant(scene, sc):
+    a = sc.describe(local_map(scene, np.eye(4)))
+    # a turn by whole sectors permutes columns exactly
+    b = sc.describe(local_map(scene, make(rot_z(13 * sc.sector_width + 1e-6))))
+    assert a.key.dtype == np.float32 and a.vector.dtype == np.float32
+    assert a.key.shape == (sc.num_rings,)
+    assert a.extra.shape == (sc.num_rings, sc.num_sectors)
+    np.testing.assert_allclose(a.key, b.key, atol=0.05)
+    assert np.linalg.norm(a.vector - b.vector) < 0.05 * np.linalg.norm(a.vector)
+    assert a.key.max() > 0.5  # the test can fail: keys are not trivially zero
+
+
+def test_empty_map_is_far(sc, scene):
+    empty = sc.describe(LocalMap(points=np.zeros((5, 3))))
+    full = sc.describe(local_map(scene, np.eye(4)))
+    assert not empty.extra.any()
+    assert sc.distance(empty, full)[0] == 1.0

@@ -1,0 +1,126 @@
+"""Verification: ICP recovers planted transforms, wrong matches are rejected, reverse revisits close."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from loopclosure.descriptors import get_descriptor
+from loopclosure.types import LocalMap
+from slam.geometry import inv, make, pose_error, rot_z
+from test_scan_context import local_map, make_scene
+from verification.acceptance import Acceptance, AcceptanceMetrics
+from verification.initial_guess import graph_guess, initial_guesses
+from verification.registration import Registration
+from verification.verifier import Verifier, get_verifier
+
+
+@pytest.fixture(scope="module")
+def world() -> np.ndarray:
+    return make_scene(0)
+
+
+@pytest.fixture(scope="module")
+def match_map(world) -> LocalMap:
+    return local_map(world, np.eye(4))
+
+
+@pytest.mark.parametrize("t, yaw_deg", [([1.5, -0.8, 0.1], 15.0), ([-1.0, 1.7, 0.0], -20.0)])
+def test_icp_recovers_planted_transform(world, match_map, t, yaw_deg):
+    T_true = make(rot_z(np.radians(yaw_deg)), t)  # T_match_query
+    out = Registration().align(local_map(world, T_true).points, match_map.points, np.eye(4))
+    dt, dr = pose_error(T_true, out.T)
+    assert out.converged and dt < 0.05 and dr < 0.5, (dt, dr)
+
+
+def test_hessian_is_rotation_first(world, match_map):
+    """Point-to-point ICP has unit per-point weights: the translation block is num_inliers * I."""
+    T_true = make(rot_z(0.1), [0.5, 0.2, 0.0])
+    out = Registration(registration_type="ICP").align(local_map(world, T_true).points, match_map.points, T_true)
+    np.testing.assert_allclose(out.H[3:, 3:], out.num_inliers * np.eye(3), rtol=1e-6, atol=1e-6)
+    assert np.trace(out.H[:3, :3]) > 10 * np.trace(out.H[3:, 3:])  # lever arms of metres scale rotation
+
+
+def test_accepted_with_sane_information(world, match_map):
+    T_true = make(rot_z(np.radians(10.0)), [1.0, 0.5, 0.0])
+    verifier = get_verifier(min_information=2.0, max_information=5e3)
+    res = verifier.verify(local_map(world, T_true), match_map, initial_guesses(graph_guess(T_true, np.eye(4))))
+    assert res.accepted and res.reason == "accepted" and res.initial_guess == "graph"
+    assert res.fitness > 0.9 and res.rmse < 0.2 and res.overlap > 0.9
+    info = res.information
+    np.testing.assert_allclose(info, info.T)
+    w = np.linalg.eigvalsh(info)
+    assert w.min() >= 2.0 - 1e-6 and w.max() <= 5e3 + 1e-6
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_wrong_match_rejected_with_reason(match_map, seed):
+    other = local_map(make_scene(seed), np.eye(4))
+    res = get_verifier().verify(other, match_map, initial_guesses(np.eye(4), yaw=0.5))
+    assert not res.accepted
+    assert res.reason.startswith(("fitness", "rmse", "overlap", "structure fitness")), res.reason
+    assert not res.information.any()
+    assert set(res.extra["guesses"]) == {"graph", "graph+yaw", "descriptor"}
+    assert res.extra["structure_fitness"] < 0.2  # the ground alone matches; walls and poles do not
+
+
+def test_acceptance_reasons():
+    acc = Acceptance(min_fitness=0.3, max_rmse=0.3, min_overlap=0.4, min_structure_fitness=0.4, min_points=10)
+    good = dict(fitness=0.9, rmse=0.1, overlap=0.9, num_source=500, num_target=500, structure_fitness=0.8, num_structure=100)
+    assert acc.check(AcceptanceMetrics(**good)) == (True, "accepted")
+    for change, reason in [({"fitness": 0.21}, "fitness 0.21 < 0.3"), ({"rmse": 0.456}, "rmse 0.456 > 0.3"),
+                           ({"overlap": 0.2}, "overlap 0.20 < 0.4"), ({"num_source": 5}, "too few points (5, 500 < 10)"),
+                           ({"structure_fitness": 0.1}, "structure fitness 0.10 < 0.4")]:
+        assert acc.check(AcceptanceMetrics(**{**good, **change})) == (False, reason)
+    assert acc.check(AcceptanceMetrics(**{**good, "structure_fitness": float("nan")}))[0]  # no normals: gate off
+
+
+def test_reverse_revisit_needs_descriptor_yaw(world, match_map):
+    T_true = make(rot_z(np.pi + 0.05), [1.2, -0.6, 0.0])  # driving the other way, 1.3 m aside
+    query_map = local_map(world, T_true)
+    T_world_query = make(rot_z(0.3), [4.0, 1.0, 0.0])  # drifted graph: heading 170 deg off
+    verifier = get_verifier()
+    graph_only = verifier.verify(query_map, match_map, initial_guesses(graph_guess(T_world_query, np.eye(4))))
+    assert not graph_only.accepted
+
+    sc = get_descriptor("scan-context", max_range=50.0)
+    _, yaw = sc.distance(sc.describe(query_map), sc.describe(match_map))
+    guesses = initial_guesses(graph_guess(T_world_query, np.eye(4)), yaw=yaw)
+    res = verifier.verify(query_map, match_map, guesses)
+    assert res.accepted and res.initial_guess in ("graph+yaw", "descriptor")
+    dt, dr = pose_error(T_true, res.T_match_query)
+    assert dt < 0.05 and dr < 0.5, (dt, dr)
+
+
+def test_too_few_points_and_max_correction(world, match_map):
+    few = LocalMap(points=match_map.points[:50])
+    res = get_verifier().verify(few, match_map, [("identity", np.eye(4))])
+    assert not res.accepted and res.reason.startswith("too few points")
+    T_true = make(rot_z(0.2), [1.5, 0.0, 0.0])
+    strict = Verifier(acceptance=Acceptance(), max_correction_m=0.5)
+    res = strict.verify(local_map(world, T_true), match_map, [("identity", np.eye(4))])
+    assert not res.accepted and res.reason.startswith("correction 1.5")
+
+
+def test_initial_guesses():
+    T_wq, T_wm = make(rot_z(0.4), [3.0, 1.0, 0.0]), make(rot_z(-0.2), [1.0, 2.0, 0.5])
+    guesses = dict(initial_guesses(graph_guess(T_wq, T_wm), yaw=2.0))
+    np.testing.assert_allclose(guesses["graph"], inv(T_wm) @ T_wq)
+    np.testing.assert_allclose(T_wm @ guesses["graph"], T_wq)
+    np.testing.assert_allclose(guesses["graph+yaw"][:3, 3], guesses["graph"][:3, 3])
+    np.testing.assert_allclose(guesses["descriptor"], make(rot_z(2.0)))
+    assert [n for n, _ in initial_guesses()] == ["identity"]
+    assert [n for n, _ in initial_guesses(graph_guess(T_wq, T_wm))] == ["graph"]
+    assert [n for n, _ in initial_guesses(None, 0.3)] == ["descriptor"]
+
+
+def test_get_verifier_from_config_section():
+    class Section:  # stands in for a pydantic section
+        def model_dump(self) -> dict:
+            return {"voxel_size": 0.4, "min_fitness": 0.6, "num_threads": 1, "max_correction_m": 3.0}
+
+    v = get_verifier(Section(), min_fitness=0.7)
+    assert v.registration.voxel_size == 0.4 and v.acceptance.min_fitness == 0.7 and v.max_correction_m == 3.0
+    from slam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="min_fitnes"):
+        get_verifier(min_fitnes=0.5)

@@ -1,0 +1,39 @@
+"""Initial guesses of T_match_query (pose of the query sensor in the match sensor frame) for ICP."""
+from __future__ import annotations
+
+import numpy as np
+
+from slam.geometry import inv, make, rot_z
+
+
+def graph_guess(T_world_query: np.ndarray, T_world_match: np.ndarray) -> np.ndarray:
+    """T_match_query from the current graph estimates of both keyframe sensor poses (4,4)."""
+    return inv(np.asarray(T_world_match, dtype=float)) @ np.asarray(T_world_query, dtype=float)
+
+
+def initial_guesses(
+    T_graph: np.ndarray | None = None,
+    yaw: float | None = None,
+    use_graph: bool = True,
+    use_descriptor: bool = True,
+) -> list[tuple[str, np.ndarray]]:
+    """Named (4,4) guesses of T_match_query to try in order.
+
+    T_graph: T_match_query from the graph, inv(T_world_match) @ T_world_query (see `graph_guess`).
+    yaw: heading of the query sensor in the match sensor frame from the descriptor, radians.
+    Returns up to three guesses:
+      "graph": T_graph (good while drift is small);
+      "graph+yaw": the graph translation with the descriptor yaw (drifted heading, close position);
+      "descriptor": rot_z(yaw), zero translation (drifted far; a reverse-direction revisit).
+    Falls back to [("identity", I)] when nothing is given.
+    """
+    guesses: list[tuple[str, np.ndarray]] = []
+    graph = None
+    if use_graph and T_graph is not None:
+        graph = np.asarray(T_graph, dtype=float)
+        guesses.append(("graph", graph))
+    if use_descriptor and yaw is not None and np.isfinite(yaw):
+        if graph is not None:
+            guesses.append(("graph+yaw", make(rot_z(yaw), graph[:3, 3])))
+        guesses.append(("descriptor", make(rot_z(yaw))))
+    return guesses or [("identity", np.eye(4))]

@@ -1,0 +1,130 @@
+"""ICP registration of two local maps with small_gicp.
+
+small_gicp linearises with a right perturbation T * exp([omega, v]) (rotation first: its factors'
+Jacobians are [R skew(p), -R]), which is GTSAM's Pose3 tangent order and retraction, so the 6x6
+Hessian it returns is already an information matrix in GTSAM order (up to scale).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+REGISTRATION_TYPES = ("ICP", "PLANE_ICP", "GICP")
+
+
+@dataclass
+class RegistrationOutput:
+    """Result of aligning source (query) onto target (match).
+
+    T: (4,4) pose of the source frame in the target frame (T_target_source = T_match_query).
+    converged: small_gicp's convergence flag of the final stage.
+    H: (6,6) Gauss-Newton Hessian at T, rotation first then translation (GTSAM order), unscaled.
+    num_inliers: correspondences within the final max correspondence distance.
+    error: final sum of squared (Mahalanobis for GICP) residuals / 2.
+    """
+
+    T: np.ndarray
+    converged: bool
+    H: np.ndarray
+    num_inliers: int
+    error: float
+
+
+@dataclass
+class PreparedCloud:
+    """A downsampled cloud with covariances and KD-tree, ready for small_gicp."""
+
+    cloud: object
+    tree: object
+
+    @property
+    def points(self) -> np.ndarray:
+        """(N,3) downsampled points, metres."""
+        return np.asarray(self.cloud.points())[:, :3]
+
+    @property
+    def normals(self) -> np.ndarray:
+        """(N,3) unit normals of the downsampled points, in the cloud's frame."""
+        return np.asarray(self.cloud.normals())[:, :3]
+
+    def __len__(self) -> int:
+        return int(self.cloud.size())
+
+
+class Registration:
+    """Coarse-to-fine ICP with small_gicp.
+
+    voxel_size: downsampling resolution, metres.
+    max_correspondence_distance: final-stage correspondence gate, metres.
+    coarse_correspondence_distances: gates of earlier stages, metres, largest first (() for one
+        stage); a wider gate first lets guesses a few metres or one descriptor sector off converge.
+    registration_type: "GICP", "PLANE_ICP" or "ICP" for the final stage (its Hessian is returned).
+    coarse_registration_type: the same for the coarse stages; point-to-plane has the wider basin
+        (all of 30 synthetic 1-2 m / 8-20 deg offsets converge, against 18 for GICP).
+    num_neighbors: neighbours for covariance / normal estimation.
+    max_iterations: per stage. num_threads: small_gicp threads.
+    """
+
+    def __init__(
+        self,
+        voxel_size: float = 0.5,
+        max_correspondence_distance: float = 1.0,
+        coarse_correspondence_distances: tuple[float, ...] = (5.0, 2.5),
+        registration_type: str = "GICP",
+        coarse_registration_type: str = "PLANE_ICP",
+        num_neighbors: int = 20,
+        max_iterations: int = 30,
+        num_threads: int = 2,
+    ):
+        for kind in (registration_type, coarse_registration_type):
+            if kind not in REGISTRATION_TYPES:
+                from slam.errors import ConfigError
+
+                raise ConfigError(f"registration type {kind!r} not in {REGISTRATION_TYPES}")
+        self.voxel_size = voxel_size
+        self.max_correspondence_distance = max_correspondence_distance
+        self.coarse_correspondence_distances = tuple(coarse_correspondence_distances)
+        self.registration_type = registration_type
+        self.coarse_registration_type = coarse_registration_type
+        self.num_neighbors = num_neighbors
+        self.max_iterations = max_iterations
+        self.num_threads = num_threads
+
+    def prepare(self, points: np.ndarray) -> PreparedCloud:
+        """Downsample (N,3) points (metres) and estimate covariances; build the KD-tree."""
+        import small_gicp
+
+        pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[:, :3])
+        cloud, tree = small_gicp.preprocess_points(
+            pts, downsampling_resolution=self.voxel_size, num_neighbors=self.num_neighbors,
+            num_threads=self.num_threads,
+        )
+        return PreparedCloud(cloud=cloud, tree=tree)
+
+    def align_prepared(self, source: PreparedCloud, target: PreparedCloud, T_init: np.ndarray) -> RegistrationOutput:
+        """Align a prepared source onto a prepared target from T_init (T_target_source guess)."""
+        import small_gicp
+
+        T = np.asarray(T_init, dtype=np.float64)
+        result = None
+        stages = [(gate, self.coarse_registration_type) for gate in self.coarse_correspondence_distances]
+        for gate, kind in (*stages, (self.max_correspondence_distance, self.registration_type)):
+            result = small_gicp.align(
+                target.cloud, source.cloud, target.tree, init_T_target_source=T,
+                registration_type=kind, max_correspondence_distance=gate,
+                num_threads=self.num_threads, max_iterations=self.max_iterations,
+            )
+            T = np.asarray(result.T_target_source)
+        logger.debug("registration: %d inliers, error %.3g, converged %s", result.num_inliers, result.error, result.converged)
+        return RegistrationOutput(
+            T=T.copy(), converged=bool(result.converged), H=np.asarray(result.H).copy(),
+            num_inliers=int(result.num_inliers), error=float(result.error),
+        )
+
+    def align(self, source_points: np.ndarray, target_points: np.ndarray, T_init: np.ndarray) -> RegistrationOutput:
+        """Pose of the source (query) cloud in the target (match) frame; (N,3) and (M,3) points in metres."""
+        return self.align_prepared(self.prepare(source_points), self.prepare(target_points), T_init)

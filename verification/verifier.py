@@ -1,0 +1,159 @@
+"""Verify a loop candidate: ICP from each initial guess, keep the best, gate it, weigh it."""
+from __future__ import annotations
+
+import inspect
+import logging
+from typing import Any
+
+import numpy as np
+from loopclosure.types import LocalMap
+from slam.geometry import pose_error, transform_points
+from verification.acceptance import Acceptance
+from verification.registration import Registration, RegistrationOutput
+from verification.types import VerificationResult
+
+logger = logging.getLogger(__name__)
+
+
+class Verifier:
+    """ICP + acceptance gates + information matrix for one candidate.
+
+    registration, acceptance: the stages (defaults when None).
+    information_scale: the small_gicp Hessian is divided by its inlier count (so it does not grow
+        with map density) and multiplied by this.
+    min_information, max_information: eigenvalue clip of the result (rad^-2 / m^-2 mixed, GTSAM
+        order); raw Hessians of 30k points are far too confident. 1e4 ~ 1 cm / 0.6 deg sigma.
+    max_correction_m, max_correction_deg: reject when ICP moved farther than this from the guess
+        it started from (None: no limit).
+    require_converged: reject when small_gicp did not report convergence.
+    stop_on_accept: stop trying guesses at the first one that passes every gate.
+    """
+
+    def __init__(
+        self,
+        registration: Registration | None = None,
+        acceptance: Acceptance | None = None,
+        information_scale: float = 1.0,
+        min_information: float = 1.0,
+        max_information: float = 1e4,
+        max_correction_m: float | None = None,
+        max_correction_deg: float | None = None,
+        require_converged: bool = True,
+        stop_on_accept: bool = False,
+    ):
+        self.registration = registration or Registration()
+        self.acceptance = acceptance or Acceptance()
+        self.information_scale = information_scale
+        self.min_information = min_information
+        self.max_information = max_information
+        self.max_correction_m = max_correction_m
+        self.max_correction_deg = max_correction_deg
+        self.require_converged = require_converged
+        self.stop_on_accept = stop_on_accept
+
+    def information(self, out: RegistrationOutput) -> np.ndarray:
+        """(6,6) information, rotation first, from the registration Hessian (see class docstring)."""
+        H = 0.5 * (out.H + out.H.T) * self.information_scale / max(out.num_inliers, 1)
+        if not np.all(np.isfinite(H)):
+            return np.eye(6) * self.min_information
+        w, V = np.linalg.eigh(H)
+        w = np.clip(w, self.min_information, self.max_information)
+        return (V * w) @ V.T
+
+    def _gate(self, out: RegistrationOutput, T_guess: np.ndarray, metrics) -> tuple[bool, str]:
+        ok, reason = self.acceptance.check(metrics)
+        if not ok:
+            return ok, reason
+        if self.require_converged and not out.converged:
+            return False, "registration did not converge"
+        dt, dr = pose_error(T_guess, out.T)
+        if self.max_correction_m is not None and dt > self.max_correction_m:
+            return False, f"correction {dt:.2f} m > {self.max_correction_m:g} m"
+        if self.max_correction_deg is not None and dr > self.max_correction_deg:
+            return False, f"correction {dr:.1f} deg > {self.max_correction_deg:g} deg"
+        return True, "accepted"
+
+    def verify(self, query_map: LocalMap, match_map: LocalMap, guesses: list[tuple[str, np.ndarray]]) -> VerificationResult:
+        """Measure T_match_query (query sensor in the match sensor frame) and decide whether to trust it.
+
+        Maps are in their own keyframe sensor frames; guesses are named (4,4) T_match_query
+        (see `initial_guess.initial_guesses`). The result is the guess that passed every gate (else
+        any), converged, with the highest fitness; metrics use the downsampled clouds.
+        """
+        src = self.registration.prepare(query_map.points)
+        tgt = self.registration.prepare(match_map.points)
+        tgt_pts = tgt.points
+        n_min = self.acceptance.min_points
+        if len(src) < n_min or len(tgt) < n_min or not guesses:
+            reason = f"too few points ({len(src)}, {len(tgt)} < {n_min})" if guesses else "no initial guess"
+            return VerificationResult(False, np.eye(4), np.zeros((6, 6)), 0.0, float("inf"), 0.0, reason)
+        target = self.acceptance.index_target(tgt_pts, tgt.normals)
+        src_pts, src_normals = src.points, src.normals
+        best = None
+        tried = {}
+        for name, T_guess in guesses:
+            out = self.registration.align_prepared(src, tgt, T_guess)
+            R = out.T[:3, :3]
+            m = self.acceptance.metrics(transform_points(out.T, src_pts), target, src_normals @ R.T)
+            ok, reason = self._gate(out, T_guess, m)
+            tried[name] = {"fitness": m.fitness, "rmse": m.rmse, "overlap": m.overlap,
+                           "structure_fitness": m.structure_fitness, "reason": reason}
+            logger.debug("guess %s: fitness %.2f rmse %.3f overlap %.2f -> %s", name, m.fitness, m.rmse, m.overlap, reason)
+            if best is None or (ok, out.converged, m.fitness) > (best[3], best[1].converged, best[2].fitness):
+                best = (name, out, m, ok, reason)
+            if ok and self.stop_on_accept:
+                break
+        name, out, m, ok, reason = best
+        info = self.information(out) if ok else np.zeros((6, 6))
+        return VerificationResult(
+            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
+            overlap=m.overlap, reason=reason, initial_guess=name,
+            extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
+                   "num_inliers": out.num_inliers, "error": out.error, "guesses": tried},
+        )
+
+
+def get_verifier(config: Any = None, /, **params) -> Verifier:
+    """A Verifier from a config section (anything with `model_dump()`, e.g. pydantic) and/or flat
+    keyword values; keywords win. Unknown names raise ConfigError. See `build_verifier` for names."""
+    values = dict(config.model_dump()) if config is not None else {}
+    values.update(params)
+    known = set(inspect.signature(build_verifier).parameters) | set(inspect.signature(Verifier).parameters)
+    unknown = sorted(set(values) - known - {"verifier_params", "registration", "acceptance"})
+    if unknown:
+        from slam.errors import ConfigError
+
+        raise ConfigError(f"verification: unknown parameter(s) {', '.join(unknown)}")
+    return build_verifier(**values)
+
+
+def build_verifier(
+    voxel_size: float = 0.5,
+    max_correspondence_distance: float = 1.0,
+    coarse_correspondence_distances: tuple[float, ...] = (5.0, 2.5),
+    registration_type: str = "GICP",
+    coarse_registration_type: str = "PLANE_ICP",
+    num_threads: int = 2,
+    inlier_distance: float = 0.5,
+    overlap_voxel: float = 1.0,
+    min_fitness: float = 0.5,
+    max_rmse: float = 0.35,
+    min_overlap: float = 0.3,
+    structure_max_normal_z: float = 0.7,
+    min_structure_fitness: float = 0.4,
+    min_points: int = 100,
+    **verifier_params,
+) -> Verifier:
+    """A Verifier from flat config values (the remaining keywords go to `Verifier`)."""
+    registration = Registration(
+        voxel_size=voxel_size, max_correspondence_distance=max_correspondence_distance,
+        coarse_correspondence_distances=coarse_correspondence_distances,
+        registration_type=registration_type, coarse_registration_type=coarse_registration_type,
+        num_threads=num_threads,
+    )
+    acceptance = Acceptance(
+        inlier_distance=inlier_distance, overlap_voxel=overlap_voxel, min_fitness=min_fitness,
+        max_rmse=max_rmse, min_overlap=min_overlap, structure_max_normal_z=structure_max_normal_z,
+        min_structure_fitness=min_structure_fitness, min_points=min_points,
+    )
+    return Verifier(registration, acceptance, **verifier_params)
