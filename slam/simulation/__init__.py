@@ -1,0 +1,111 @@
+"""Synthetic KITTI-layout sequences: a procedural town, a looping drive and a ray-cast 64-beam LiDAR.
+
+`simulate(out, seed)` writes OUT/sequences/00/{velodyne,labels,calib.txt,times.txt,world.json} and
+OUT/poses/00.txt (left-camera frame, as KITTI) and returns the sequence folder.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+log = logging.getLogger(__name__)
+
+
+class SimParams(BaseModel):
+    """Every knob of the synthetic world; lengths in metres, angles in degrees, times in seconds."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # town
+    blocks_x: int = Field(4, ge=1)
+    blocks_y: int = Field(4, ge=1)
+    block_min_m: float = Field(48.0, gt=20.0)
+    block_max_m: float = Field(80.0, gt=20.0)
+    road_width_m: float = Field(14.0, gt=4.0)
+    sidewalk_width_m: float = Field(3.0, gt=0.5)
+    curb_height_m: float = Field(0.12, ge=0.0)
+    margin_m: float = Field(60.0, ge=0.0)
+    ground_cell_m: float = Field(1.5, gt=0.1)
+    terrain_amplitude_m: float = Field(0.6, ge=0.0)
+    terrain_wavelength_m: float = Field(120.0, gt=1.0)
+    lot_min_m: float = Field(10.0, gt=6.0)
+    lot_max_m: float = Field(28.0, gt=6.0)
+    building_probability: float = Field(0.75, ge=0.0, le=1.0)
+    building_min_height_m: float = Field(5.0, gt=1.0)
+    building_max_height_m: float = Field(28.0, gt=1.0)
+    pole_spacing_m: float = Field(30.0, gt=2.0)
+    sign_probability: float = Field(0.5, ge=0.0, le=1.0)
+    street_tree_probability: float = Field(0.5, ge=0.0, le=1.0)
+    margin_trees: int = Field(150, ge=0)
+    # parked cars: a slot is occupied per visit epoch; persistent cars stay for the whole drive
+    parking_side_probability: float = Field(0.7, ge=0.0, le=1.0)
+    car_occupancy: float = Field(0.6, ge=0.0, le=1.0)
+    car_persistent_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    # route
+    num_scans: int = Field(1200, ge=1)
+    speed_mps: float = Field(9.5, gt=0.0)
+    speed_variation: float = Field(0.1, ge=0.0, lt=0.5)
+    max_lateral_accel_mps2: float = Field(3.0, gt=0.0)
+    max_accel_mps2: float = Field(1.5, gt=0.0)
+    corner_radius_m: float = Field(9.0, gt=2.0)
+    lane_offset_m: float = Field(1.3, ge=0.0)
+    other_lane_shift_m: float = Field(2.5, ge=0.0)
+    explore_edges: int = Field(5, ge=2)
+    revisit_edges: int = Field(2, ge=1)
+    # sensor (HDL-64E-like)
+    num_beams: int = Field(64, ge=1)
+    fov_up_deg: float = 2.0
+    fov_split_deg: float = -8.5
+    fov_down_deg: float = -24.8
+    azimuth_steps: int = Field(2000, ge=8)
+    max_range_m: float = Field(100.0, gt=0.0)
+    min_range_m: float = Field(1.0, ge=0.0)
+    mount_height_m: float = Field(1.73, gt=0.0)
+    range_noise_m: float = Field(0.02, ge=0.0)
+    dropout: float = Field(0.06, ge=0.0, lt=1.0)
+    scan_rate_hz: float = Field(10.0, gt=0.0)
+    motion_distortion: bool = True
+
+
+def simulate(output_dir: Path, seed: int = 0, *, num_scans: int | None = None, params: SimParams | None = None,
+             progress: Callable[[int, int], None] | None = None) -> Path:
+    """Write (or reuse) a synthetic KITTI-layout sequence and return OUT/sequences/00.
+
+    The same seed and params give byte-identical files. If the folder already holds a complete
+    sequence for the same seed, params and length, nothing is regenerated; an interrupted run keeps
+    the scans it finished. progress(done, total) is called after every scan.
+    """
+    from slam.simulation.route import plan_route
+    from slam.simulation.sensor import Lidar, LabelledScene
+    from slam.simulation.world import build_world
+    from slam.simulation.writer import KittiWriter
+
+    params = params or SimParams()
+    n = int(num_scans or params.num_scans)
+    writer = KittiWriter(Path(output_dir), seed, params, n)
+    if writer.is_complete():
+        log.info("reusing complete synthetic sequence in %s", writer.sequence_dir)
+        return writer.sequence_dir
+    world = build_world(params, seed)
+    route = plan_route(world, params, seed, n)
+    stamps = np.arange(n) / params.scan_rate_hz
+    writer.begin(stamps, route.pose_at(stamps))
+    lidar, presence = Lidar(params), route.car_presence(world, params, seed)
+    scene, scene_epoch = None, -1
+    for k in range(n):
+        if not writer.has_scan(k):
+            epoch = route.epoch_of(stamps[k])
+            if epoch != scene_epoch:  # the parked cars changed: rebuild the scene (cheap)
+                scene, scene_epoch = LabelledScene([world.static, world.cars(presence[epoch])]), epoch
+            writer.write_scan(k, lidar.scan(scene, route.pose_at, stamps[k], np.random.default_rng([seed, 1, k])))
+        if progress is not None:
+            progress(k + 1, n)
+    writer.finish()
+    return writer.sequence_dir
+
+
+__all__ = ["SimParams", "simulate"]

@@ -1,0 +1,118 @@
+"""KITTI / SemanticKITTI layout output for the synthetic sequence.
+
+OUT/sequences/00/velodyne/NNNNNN.bin   float32 x y z intensity, sensor (Velodyne) frame, metres
+OUT/sequences/00/labels/NNNNNN.label   uint32: class id (lower 16 bits) | instance id << 16
+OUT/sequences/00/calib.txt             P0..P3 and Tr (Velodyne -> left camera), KITTI 00's values
+OUT/sequences/00/times.txt             scan time in seconds, one line per scan
+OUT/sequences/00/world.json            seed, params, number of scans, whether complete
+OUT/poses/00.txt                       ground truth in the left-camera frame: Tr @ T_velo @ inv(Tr)
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from slam import geometry
+
+if TYPE_CHECKING:
+    from slam.simulation import SimParams
+    from slam.simulation.sensor import Scan
+
+log = logging.getLogger(__name__)
+
+# KITTI odometry sequence 00 calibration (2011_10_03): Tr maps Velodyne points into the left gray camera
+# (x right, y down, z forward); P0..P3 are its rectified projection matrices.
+TR_VELO_TO_CAM = np.array([
+    [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+    [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+    [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
+    [0.0, 0.0, 0.0, 1.0]])
+_P = {"P0": (0.0, 0.0, 0.0), "P1": (-3.861448e02, 0.0, 0.0),
+      "P2": (4.538225e01, -1.130887e-01, 3.779761e-03), "P3": (-3.372877e02, 2.369057e00, 4.915215e-03)}
+
+
+def velo_to_cam_poses(poses: np.ndarray) -> np.ndarray:
+    """(N,4,4) Velodyne poses in the world -> KITTI ground truth (left camera): Tr @ T @ inv(Tr)."""
+    return geometry.change_frame(poses, geometry.inv(TR_VELO_TO_CAM))
+
+
+def calib_text() -> str:
+    """calib.txt content: P0..P3 (3x4, row-major) and Tr."""
+    lines = []
+    for name, (tx, ty, tz) in _P.items():
+        P = [7.188560e02, 0.0, 6.071928e02, tx, 0.0, 7.188560e02, 1.852157e02, ty, 0.0, 0.0, 1.0, tz]
+        lines.append(f"{name}: " + " ".join(f"{v:.12e}" for v in P))
+    lines.append("Tr: " + " ".join(f"{v:.12e}" for v in TR_VELO_TO_CAM[:3].ravel()))
+    return "\n".join(lines) + "\n"
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write via a temporary file and rename, so a file that exists is complete."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+class KittiWriter:
+    """Writes one synthetic sequence (00) under `root`; knows whether a matching one is already there."""
+
+    def __init__(self, root: Path, seed: int, params: SimParams, num_scans: int):
+        self.root, self.n = Path(root), num_scans
+        self.sequence_dir = self.root / "sequences" / "00"
+        self.velodyne, self.labels = self.sequence_dir / "velodyne", self.sequence_dir / "labels"
+        self.manifest = {"generator": "slam.simulation", "format": 1, "seed": int(seed), "num_scans": num_scans,
+                         "params": params.model_dump(mode="json")}
+
+    def _read_manifest(self) -> dict | None:
+        try:
+            return json.loads((self.sequence_dir / "world.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def _matches(self, m: dict | None) -> bool:
+        return m is not None and all(m.get(k) == v for k, v in self.manifest.items())
+
+    def is_complete(self) -> bool:
+        """True when world.json matches seed/params/length, says complete and every scan file is there."""
+        m = self._read_manifest()
+        if not (self._matches(m) and m.get("complete")):
+            return False
+        return (len(list(self.velodyne.glob("*.bin"))) == self.n and len(list(self.labels.glob("*.label"))) == self.n
+                and (self.root / "poses" / "00.txt").is_file())
+
+    def begin(self, stamps: np.ndarray, poses: np.ndarray) -> None:
+        """Write calib, times, ground truth and an incomplete world.json. Scans of a matching interrupted
+        run are kept; otherwise old scan files are removed. poses: (N,4,4) Velodyne poses in the world."""
+        keep = self._matches(self._read_manifest())
+        for d in (self.velodyne, self.labels, self.root / "poses"):
+            d.mkdir(parents=True, exist_ok=True)
+        if not keep:
+            for f in [*self.velodyne.glob("[0-9]*.bin"), *self.labels.glob("[0-9]*.label")]:
+                f.unlink()
+        (self.sequence_dir / "calib.txt").write_text(calib_text())
+        (self.sequence_dir / "times.txt").write_text("".join(f"{t:.6e}\n" for t in stamps))
+        rows = geometry.to_kitti_rows(velo_to_cam_poses(poses))
+        (self.root / "poses" / "00.txt").write_text("".join(" ".join(f"{v:.12e}" for v in r) + "\n" for r in rows))
+        self._write_manifest(complete=False)
+
+    def _write_manifest(self, complete: bool) -> None:
+        _write_atomic(self.sequence_dir / "world.json",
+                      json.dumps({**self.manifest, "complete": complete}, indent=1, sort_keys=True).encode())
+
+    def has_scan(self, k: int) -> bool:
+        return (self.velodyne / f"{k:06d}.bin").is_file() and (self.labels / f"{k:06d}.label").is_file()
+
+    def write_scan(self, k: int, scan: Scan) -> None:
+        pts = np.column_stack([scan.points, scan.intensity]).astype(np.float32)
+        words = (scan.labels | (scan.instances << 16)).astype(np.uint32)
+        _write_atomic(self.labels / f"{k:06d}.label", words.tobytes())
+        _write_atomic(self.velodyne / f"{k:06d}.bin", pts.tobytes())
+
+    def finish(self) -> None:
+        self._write_manifest(complete=True)
+        log.info("wrote %d synthetic scans to %s", self.n, self.sequence_dir)
