@@ -19,7 +19,10 @@ class Section(BaseModel):
 class DataConfig(Section):
     max_range: float = Field(100.0, gt=0, description="points farther than this (m) are ignored")
     min_range: float = Field(2.0, ge=0, description="points nearer than this (m) are ignored (the car itself)")
-    deskew: bool = Field(True, description="motion-compensate scans when the format has per-point times")
+    deskew: bool = Field(True, description="motion-compensate scans to mid-sweep when per-point times exist")
+    azimuth_timestamps: Literal["auto", "on", "off"] = Field(
+        "auto", description="derive per-point times from azimuth when the format has none (spinning "
+                            "LiDAR, sweep cut behind the sensor); auto: for readers that declare it (KITTI)")
     scan_rate_hz: float = Field(10.0, gt=0, description="assumed rate when the dataset has no timestamps")
 
 
@@ -40,8 +43,8 @@ class KeyframeConfig(Section):
 
 class LocalMapConfig(Section):
     kind: Literal["accumulate", "scan"] = "accumulate"
-    window_m: float = Field(20.0, ge=0, description="scans from this much travel before the keyframe")
-    max_scans: int = Field(40, ge=1, description="at most this many scans per local map")
+    window_m: float = Field(20.0, ge=0, description="scans within +-window/2 of travel around the keyframe")
+    max_scans: int = Field(60, ge=1, description="scan buffer; a keyframe's map is built when it is full at the latest")
     voxel_size: float = Field(0.3, gt=0, description="voxel downsampling of the local map (m)")
     max_range: float = Field(60.0, gt=0, description="crop radius around the keyframe (m)")
 

@@ -13,14 +13,14 @@ from slam import geometry
 class Keyframe:
     """id: keyframe number; scan: input scan index; T_odom: (4,4) odometry pose (sensor frame).
 
-    local_map: dense map in this keyframe's sensor frame; stamp: seconds.
+    local_map: dense map in this keyframe's sensor frame (None until built); stamp: seconds.
     """
 
     id: int
     scan: int
     stamp: float
     T_odom: np.ndarray
-    local_map: LocalMap = field(repr=False)
+    local_map: LocalMap | None = field(default=None, repr=False)
 
 
 class KeyframeSelector:

@@ -85,7 +85,8 @@ class LoopCloser:
         match = self.keyframes[cand.match]
         T_guess = geometry.inv(graph_pose(match.id)) @ graph_pose(kf.id)
         with self.timer("verification"):
-            result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw))
+            result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw),
+                                          keys=(kf.id, match.id))
         logger.debug("loop %d->%d d=%.3f: %s", kf.id, match.id, cand.distance, result.reason)
         return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result)
 

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slam import geometry
 from slam.config import DataConfig, OdometryConfig
 
 
@@ -12,8 +13,8 @@ from slam.config import DataConfig, OdometryConfig
 class OdometryResult:
     """T_world_scan: (4,4) pose of the scan's sensor frame in the odometry world frame.
 
-    points: (N,3) the scan in its sensor frame, deskewed when timestamps were given, same order
-        and length as the input (so labels stay aligned).
+    points: (N,3) the scan in its sensor frame at mid-sweep, deskewed when timestamps were given,
+        same order and length as the input (so labels stay aligned).
     sigma: KISS-ICP's adaptive correspondence threshold (m), a proxy of registration uncertainty.
     """
 
@@ -47,11 +48,35 @@ class KissOdometry:
         self._deskew = data.deskew
 
     def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
-        """Register one scan ((N,3) sensor frame, optional (N,) times in [0,1])."""
-        delta = self._kiss.last_delta
-        # An empty array tells KISS-ICP "no per-point times": it then skips deskewing.
-        stamps = timestamps if (timestamps is not None and self._deskew) else np.array([])
-        self._kiss.register_frame(points, stamps)
+        """Register one scan ((N,3) sensor frame, optional (N,) times in [0,1] over the sweep).
+
+        With times, the scan is deskewed with KISS-ICP's constant-velocity model to the middle of
+        the sweep (KISS-ICP's own deskew refers to its end), so poses are those of the mid-sweep
+        sensor, as KITTI's ground truth is.
+        """
+        if timestamps is not None and self._deskew and len(timestamps) == len(points):
+            delta = _orthonormal(self._kiss.last_delta)
+            at_end = self._deskewer.preprocess(points, timestamps, delta)
+            half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
+            points = geometry.transform_points(half, at_end)
+        # An empty array tells KISS-ICP "no per-point times": the scan is already deskewed.
+        self._kiss.register_frame(points, np.array([]))
         sigma = float(self._kiss.adaptive_threshold.get_threshold())
-        deskewed = points if stamps.size == 0 else self._deskewer.preprocess(points, stamps, delta)
-        return OdometryResult(self._kiss.last_pose.copy(), deskewed, sigma)
+        return OdometryResult(self._kiss.last_pose.copy(), points, sigma)
+
+
+def azimuth_timestamps(points: np.ndarray) -> np.ndarray:
+    """(N,) sweep times in [0,1] of a spinning LiDAR from each point's azimuth.
+
+    For a head turning clockwise seen from above whose sweep starts and ends behind the sensor
+    (Velodyne HDL-64E in KITTI): t = (pi - atan2(y, x)) / 2pi, so t = 0.5 straight ahead.
+    """
+    return (np.pi - np.arctan2(points[:, 1], points[:, 0])) / (2.0 * np.pi)
+
+
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    """T with its rotation re-orthonormalised (Sophus rejects drifted rotations)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ Vt
+    return out

@@ -11,7 +11,7 @@ import numpy as np
 
 from slam import geometry
 from slam.errors import SlamError
-from slam.evaluation_io import write_kitti, write_tum
+from slam.datasets.poses_io import write_kitti, write_tum
 from slam.loop_closer import LoopRecord
 
 LOOP_COLUMNS = ["query", "match", "distance", "fitness", "rmse", "overlap", "accepted", "reason",

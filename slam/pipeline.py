@@ -12,7 +12,7 @@ from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
 from slam.local_map import get_local_map
 from slam.loop_closer import LoopCloser, LoopRecord
-from slam.odometry import KissOdometry
+from slam.odometry import KissOdometry, azimuth_timestamps
 from slam.pose_graph import PoseGraph, sigmas_to_information
 from slam.timing import StageTimer
 
@@ -29,14 +29,23 @@ class ScanResult:
     loops: list[LoopRecord] = field(default_factory=list)
 
 
+def resolve_azimuth_times(config: SlamConfig, dataset) -> bool:
+    """config.data.azimuth_timestamps: on / off, or auto = what the reader declares (`azimuth_times`)."""
+    mode = config.data.azimuth_timestamps
+    return mode == "on" or (mode == "auto" and bool(getattr(dataset, "azimuth_times", False)))
+
+
 class SlamPipeline:
     """Feed scans in order with `process_scan`; read poses at any time.
 
     Frames: every pose is T_world_sensor (4x4) with the world = the first scan's sensor frame.
     """
 
-    def __init__(self, config: SlamConfig):
+    def __init__(self, config: SlamConfig, azimuth_times: bool = False):
+        """azimuth_times: derive per-point times from azimuth for frames without them (see
+        `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset."""
         self.config = config
+        self.azimuth_times = azimuth_times
         self.timer = StageTimer()
         self.odometry = KissOdometry(config.data, config.odometry)
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
@@ -49,21 +58,38 @@ class SlamPipeline:
         self.odom_poses: list[np.ndarray] = []
         self.scan_keyframe: list[int] = []  # keyframe each scan hangs from
         self.loops: list[LoopRecord] = []
+        self._pending: list[tuple[Keyframe, float]] = []  # keyframes waiting for their local map
 
     def process_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
         """Register one scan (sensor frame), update the keyframe graph, close loops."""
+        times = frame.timestamps
+        if times is None and self.azimuth_times:
+            times = azimuth_timestamps(frame.points)
         with self.timer("odometry"):
-            odom = self.odometry.register(frame.points, frame.timestamps)
+            odom = self.odometry.register(frame.points, times)
         with self.timer("local_map"):
             self.local_map.add_scan(odom.T_world_scan, odom.points, frame.labels)
         result = ScanResult(index, odom.T_world_scan)
         if self.selector.is_keyframe(odom.T_world_scan):
             self.selector.accept(odom.T_world_scan)
             result.keyframe = self._new_keyframe(index, stamp, odom.T_world_scan)
-            result.loops = self._close_loops(result.keyframe)
         self.odom_poses.append(odom.T_world_scan)
         self.scan_keyframe.append(self.keyframes[-1].id)
+        while self._pending and self.local_map.ready(self._pending[0][1]):
+            result.loops.extend(self._finish_keyframe(*self._pending.pop(0)))
         return result
+
+    def finish(self) -> list[LoopRecord]:
+        """End of the sequence: build the maps of keyframes still waiting for scans, close their loops."""
+        records = []
+        while self._pending:
+            records.extend(self._finish_keyframe(*self._pending.pop(0)))
+        return records
+
+    def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:
+        with self.timer("local_map"):
+            kf.local_map = self.local_map.build(kf.T_odom, centre)
+        return self._close_loops(kf)
 
     def skip_scan(self, index: int) -> None:
         """A scan could not be read: predict its pose (constant velocity) so outputs stay aligned."""
@@ -74,9 +100,9 @@ class SlamPipeline:
             self.scan_keyframe.append(self.keyframes[-1].id)
 
     def _new_keyframe(self, index: int, stamp: float, T_odom: np.ndarray) -> Keyframe:
-        with self.timer("local_map"):
-            local_map = self.local_map.build(T_odom)
-        kf = Keyframe(len(self.keyframes), index, stamp, T_odom.copy(), local_map)
+        """Add the keyframe to the graph now; its local map (and loop search) waits for later scans."""
+        kf = Keyframe(len(self.keyframes), index, stamp, T_odom.copy())
+        self._pending.append((kf, self.local_map.travelled))
         with self.timer("graph_update"):
             if self.keyframes:
                 prev = self.keyframes[-1]

@@ -4,8 +4,9 @@ from __future__ import annotations
 import numpy as np
 
 from slam.datasets.base import Dataset
-from slam.evaluation import (QueryRecord, accepted_loop_errors, count_wrong_loops, evaluate_trajectories,
-                             has_eligible_positive, loop_precision_recall)
+from slam.evaluation import evaluate_trajectories
+from slam.loop_metrics import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
+                               loop_precision_recall)
 from slam.pipeline import SlamPipeline
 
 LOOP_PROTOCOL = ("retrieval: top-1 of each keyframe query over keyframes older than the exclusion "

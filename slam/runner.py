@@ -14,7 +14,7 @@ from slam.config import SlamConfig, dump_config
 from slam.datasets.base import Dataset
 from slam.errors import BadScanError
 from slam.outputs import ResultsWriter, results_dir
-from slam.pipeline import SlamPipeline
+from slam.pipeline import SlamPipeline, resolve_azimuth_times
 from slam.run_metrics import run_metrics
 
 logger = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     gt = dataset.gt_poses
     anchor = gt[0] if gt is not None else np.eye(4)
     writer = ResultsWriter(folder, dataset.to_gt_frame, anchor)
-    pipeline = SlamPipeline(config)
+    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset))
     stamps = _stamps(dataset, config.data.scan_rate_hz)
     n = len(dataset) if max_scans is None else min(max_scans, len(dataset))
     skipped, start = 0, time.perf_counter()
@@ -71,6 +71,8 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
             bar.set_postfix(kf=len(pipeline.keyframes), loops=pipeline.graph.num_loops)
         if not pipeline.odom_poses:
             raise BadScanError(getattr(dataset, "root", dataset.name), "no readable scan in the sequence")
+        for rec in pipeline.finish():
+            writer.write_loop(rec)
         poses = pipeline.scan_poses()
         writer.flush_poses(poses, stamps)
         pipeline.graph.write_g2o(folder / "graph.g2o")

@@ -37,3 +37,12 @@ def test_missing_and_malformed_files(tmp_path):
     bad.write_text("a: [1, 2\n")
     with pytest.raises(ConfigError, match="YAML"):
         load_config(bad)
+
+
+def test_shipped_example_configs_load():
+    from pathlib import Path
+
+    shipped = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+    assert shipped
+    for path in shipped:
+        load_config(path)

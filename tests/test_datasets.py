@@ -10,7 +10,7 @@ import pytest
 from slam import geometry
 from slam.datasets import available, get_dataset
 from slam.datasets.base import Dataset
-from slam.datasets.poses_io import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
+from slam.datasets.poses_io import read_kitti_poses, read_tum_poses, write_kitti, write_tum
 from slam.errors import BadScanError, ConfigError, DataError
 
 RNG = np.random.default_rng(7)
@@ -47,7 +47,7 @@ def kitti_root(tmp_path: Path) -> tuple[Path, list[np.ndarray], list[np.ndarray]
     (seq / "times.txt").write_text("0.0\n0.1\n0.2\n")
     T_cam = random_poses(3)
     (tmp_path / "poses").mkdir()
-    write_kitti_poses(tmp_path / "poses" / "07.txt", T_cam)
+    write_kitti(tmp_path / "poses" / "07.txt", T_cam)
     return tmp_path, scans, labels, T_cam
 
 
@@ -286,17 +286,17 @@ def test_folder_empty(tmp_path: Path) -> None:
 
 def test_pose_files_round_trip_and_errors(tmp_path: Path) -> None:
     poses = random_poses(4)
-    write_kitti_poses(tmp_path / "k.txt", poses)
+    write_kitti(tmp_path / "k.txt", poses)
     np.testing.assert_allclose(read_kitti_poses(tmp_path / "k.txt"), poses, atol=1e-8)
-    write_tum_poses(tmp_path / "t.txt", np.arange(4) * 0.1, poses)
+    write_tum(tmp_path / "t.txt", np.arange(4) * 0.1, poses)
     stamps, back = read_tum_poses(tmp_path / "t.txt")
     np.testing.assert_allclose(stamps, np.arange(4) * 0.1)
     np.testing.assert_allclose(back, poses, atol=1e-8)
     (tmp_path / "bad.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n")
-    with pytest.raises(DataError, match=r"bad\.txt: line 2: expected 12 numbers, got 11"):
+    with pytest.raises(DataError, match=r"bad\.txt: line 2: 11 columns, expected 12"):
         read_kitti_poses(tmp_path / "bad.txt")
     (tmp_path / "bad2.txt").write_text("# t x y z qx qy qz qw\n0 1 2 3 0 0 0 one\n")
-    with pytest.raises(DataError, match=r"bad2\.txt: line 2: not a number"):
+    with pytest.raises(DataError, match=r"bad2\.txt: line 2: non-numeric"):
         read_tum_poses(tmp_path / "bad2.txt")
 
 

@@ -11,7 +11,8 @@ from slam import geometry
 from slam.simulation import SimParams, simulate
 from slam.simulation.route import plan_route
 from slam.simulation.sensor import LabelledScene, Lidar
-from slam.simulation.world import MeshBuilder, build_world
+from slam.simulation.mesh import MeshBuilder
+from slam.simulation.world import build_world
 
 SMALL = SimParams(azimuth_steps=360)  # same town and route as the default, fewer rays
 N_SMALL = 30

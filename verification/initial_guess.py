@@ -16,6 +16,7 @@ def initial_guesses(
     yaw: float | None = None,
     use_graph: bool = True,
     use_descriptor: bool = True,
+    same_yaw_deg: float = 10.0,
 ) -> list[tuple[str, np.ndarray]]:
     """Named (4,4) guesses of T_match_query to try in order.
 
@@ -25,7 +26,8 @@ def initial_guesses(
       "graph": T_graph (good while drift is small);
       "graph+yaw": the graph translation with the descriptor yaw (drifted heading, close position);
       "descriptor": rot_z(yaw), zero translation (drifted far; a reverse-direction revisit).
-    Falls back to [("identity", I)] when nothing is given.
+    "graph+yaw" is skipped when the descriptor yaw is within `same_yaw_deg` of the graph's (it
+    would repeat "graph"). Falls back to [("identity", I)] when nothing is given.
     """
     guesses: list[tuple[str, np.ndarray]] = []
     graph = None
@@ -34,6 +36,8 @@ def initial_guesses(
         guesses.append(("graph", graph))
     if use_descriptor and yaw is not None and np.isfinite(yaw):
         if graph is not None:
-            guesses.append(("graph+yaw", make(rot_z(yaw), graph[:3, 3])))
+            dyaw = np.angle(np.exp(1j * (yaw - np.arctan2(graph[1, 0], graph[0, 0]))))
+            if abs(np.degrees(dyaw)) > same_yaw_deg:
+                guesses.append(("graph+yaw", make(rot_z(yaw), graph[:3, 3])))
         guesses.append(("descriptor", make(rot_z(yaw))))
     return guesses or [("identity", np.eye(4))]

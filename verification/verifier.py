@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import inspect
 import logging
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
 from loopclosure.types import LocalMap
 from slam.geometry import pose_error, transform_points
 from verification.acceptance import Acceptance
-from verification.registration import Registration, RegistrationOutput
+from verification.registration import PreparedCloud, Registration, RegistrationOutput
 from verification.types import VerificationResult
 
 logger = logging.getLogger(__name__)
@@ -39,7 +40,8 @@ class Verifier:
         max_correction_m: float | None = None,
         max_correction_deg: float | None = None,
         require_converged: bool = True,
-        stop_on_accept: bool = False,
+        stop_on_accept: bool = True,
+        cache_size: int = 16,
     ):
         self.registration = registration or Registration()
         self.acceptance = acceptance or Acceptance()
@@ -50,6 +52,21 @@ class Verifier:
         self.max_correction_deg = max_correction_deg
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
+        # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
+        # usually verified against several consecutive queries.
+        self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
+        self.cache_size = cache_size
+
+    def _prepare(self, local_map: LocalMap, key: int | None) -> PreparedCloud:
+        if key is not None and key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        cloud = self.registration.prepare(local_map.points)
+        if key is not None and self.cache_size > 0:
+            self._cache[key] = cloud
+            if len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+        return cloud
 
     def information(self, out: RegistrationOutput) -> np.ndarray:
         """(6,6) information, rotation first, from the registration Hessian (see class docstring)."""
@@ -73,15 +90,17 @@ class Verifier:
             return False, f"correction {dr:.1f} deg > {self.max_correction_deg:g} deg"
         return True, "accepted"
 
-    def verify(self, query_map: LocalMap, match_map: LocalMap, guesses: list[tuple[str, np.ndarray]]) -> VerificationResult:
+    def verify(self, query_map: LocalMap, match_map: LocalMap, guesses: list[tuple[str, np.ndarray]],
+               keys: tuple[int, int] | None = None) -> VerificationResult:
         """Measure T_match_query (query sensor in the match sensor frame) and decide whether to trust it.
 
         Maps are in their own keyframe sensor frames; guesses are named (4,4) T_match_query
         (see `initial_guess.initial_guesses`). The result is the guess that passed every gate (else
         any), converged, with the highest fitness; metrics use the downsampled clouds.
+        keys: (query id, match id) to cache the prepared clouds under (maps must not change).
         """
-        src = self.registration.prepare(query_map.points)
-        tgt = self.registration.prepare(match_map.points)
+        src = self._prepare(query_map, None if keys is None else keys[0])
+        tgt = self._prepare(match_map, None if keys is None else keys[1])
         tgt_pts = tgt.points
         n_min = self.acceptance.min_points
         if len(src) < n_min or len(tgt) < n_min or not guesses:

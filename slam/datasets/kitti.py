@@ -88,7 +88,13 @@ def _sequence_dir(data_dir: Path, sequence: str | None) -> Path:
 
 
 class KittiDataset:
-    """Lazy KITTI odometry sequence; Frame.points in the Velodyne frame, stamps from times.txt (s)."""
+    """Lazy KITTI odometry sequence; Frame.points in the Velodyne frame, stamps from times.txt (s).
+
+    KITTI scans carry no per-point times but come from an HDL-64E whose sweep is cut behind the car,
+    with ground truth at mid-sweep; `azimuth_times` tells the pipeline it may derive them.
+    """
+
+    azimuth_times = True
 
     def __init__(self, data_dir: str | Path, sequence: str | None = None, correct: bool = False):
         """correct: apply kiss-icp's 0.205 deg vertical correction to every scan (off by default)."""

@@ -16,7 +16,8 @@ from scipy.ndimage import gaussian_filter1d
 
 if TYPE_CHECKING:
     from slam.simulation import SimParams
-    from slam.simulation.world import Terrain, World
+    from slam.simulation.ground import Terrain
+    from slam.simulation.world import World
 
 log = logging.getLogger(__name__)
 DIRS = ((1, 0), (0, 1), (-1, 0), (0, -1))  # east, north, west, south in grid steps

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from slam.simulation.world import (BUILDING, CAR, FENCE, POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUNK,
-                                   VEGETATION, Mesh)
+from slam.simulation.mesh import (BUILDING, CAR, FENCE, POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUNK,
+                                  VEGETATION, Mesh)
 
 if TYPE_CHECKING:
     from slam.simulation import SimParams

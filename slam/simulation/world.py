@@ -2,113 +2,24 @@
 
 World frame: metres, z up, streets axis-aligned; street centrelines at x = grid.xs[i] and y = grid.ys[j].
 Every triangle carries a SemanticKITTI class id and an instance id (0 for stuff, slot + 1 for cars).
+The parts are built in ground.py (streets, terrain), town.py (lots, furniture) and mesh.py (primitives).
 """
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from slam.simulation.ground import StreetGrid, Terrain, add_ground
+from slam.simulation.mesh import CAR, Mesh, MeshBuilder
+from slam.simulation.town import add_buildings, add_street_furniture
 
 if TYPE_CHECKING:
     from slam.simulation import SimParams
 
 log = logging.getLogger(__name__)
-
-CAR, ROAD, SIDEWALK, BUILDING, FENCE, VEGETATION, TRUNK, TERRAIN, POLE, SIGN = 10, 40, 48, 50, 51, 70, 71, 72, 80, 81
-
-
-@dataclass
-class Mesh:
-    """Triangles in the world frame: vertices (V,3) m, triangles (F,3) int, labels/instances (F,) uint32."""
-
-    vertices: np.ndarray
-    triangles: np.ndarray
-    labels: np.ndarray
-    instances: np.ndarray
-
-
-@lru_cache(maxsize=None)
-def _template(kind: str) -> tuple[np.ndarray, np.ndarray]:
-    """Unit primitive (vertices, triangles): box/cylinder with base at z=0, unit size; sphere of radius 1."""
-    import open3d as o3d
-
-    tm = o3d.geometry.TriangleMesh
-    m = {"box": lambda: tm.create_box().translate((-0.5, -0.5, 0.0)),
-         "cylinder": lambda: tm.create_cylinder(radius=1.0, height=1.0, resolution=8, split=1).translate((0, 0, 0.5)),
-         "sphere": lambda: tm.create_sphere(radius=1.0, resolution=5)}[kind]()
-    return np.asarray(m.vertices, dtype=float), np.asarray(m.triangles, dtype=np.int64)
-
-
-class MeshBuilder:
-    """Accumulates labelled parts and concatenates them into one Mesh."""
-
-    def __init__(self) -> None:
-        self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-        self._count = 0
-
-    def add_raw(self, v: np.ndarray, f: np.ndarray, labels: np.ndarray | int, instance: int = 0) -> None:
-        """Add triangles f (indices into v) with one label each (or one label for all)."""
-        lab = np.broadcast_to(np.asarray(labels, dtype=np.uint32), (len(f),))
-        self._parts.append((v, f + self._count, lab, np.full(len(f), instance, dtype=np.uint32)))
-        self._count += len(v)
-
-    def add(self, kind: str, base: np.ndarray, size: tuple[float, float, float], label: int,
-            yaw: float = 0.0, instance: int = 0) -> None:
-        """A box/cylinder (base centre at `base`, size = length, width, height) or sphere (centre, radii)."""
-        v, f = _template(kind)
-        c, s = np.cos(yaw), np.sin(yaw)
-        v = v * np.asarray(size)
-        v = np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]]) + np.asarray(base)
-        self.add_raw(v, f, label, instance)
-
-    def build(self) -> Mesh:
-        if not self._parts:
-            return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint32), np.zeros(0, np.uint32))
-        v, f, lab, ins = (np.concatenate(x) for x in zip(*self._parts))
-        return Mesh(v, f, lab, ins)
-
-
-@dataclass
-class Terrain:
-    """Gentle height field h(x, y) = sum_k a_k sin(k_k . (x, y) + phi_k), metres."""
-
-    amplitudes: np.ndarray  # (K,) m
-    wavevectors: np.ndarray  # (K,2) rad/m
-    phases: np.ndarray  # (K,) rad
-
-    @classmethod
-    def random(cls, rng: np.random.Generator, amplitude: float, wavelength: float) -> Terrain:
-        scales = np.array([1.0, 0.6, 0.35])
-        ang = rng.uniform(0, 2 * np.pi, 3)
-        k = (2 * np.pi / (wavelength * scales))[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
-        return cls(amplitude * np.array([0.6, 0.3, 0.1]), k, rng.uniform(0, 2 * np.pi, 3))
-
-    def _arg(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return np.multiply.outer(x, self.wavevectors[:, 0]) + np.multiply.outer(y, self.wavevectors[:, 1]) + self.phases
-
-    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return np.sin(self._arg(np.asarray(x), np.asarray(y))) @ self.amplitudes
-
-    def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(dh/dx, dh/dy), dimensionless."""
-        c = np.cos(self._arg(np.asarray(x), np.asarray(y))) * self.amplitudes
-        return c @ self.wavevectors[:, 0], c @ self.wavevectors[:, 1]
-
-
-@dataclass
-class StreetGrid:
-    """Street centrelines xs (nx,), ys (ny,) in metres; road half-width and sidewalk width in metres."""
-
-    xs: np.ndarray
-    ys: np.ndarray
-    road_half: float
-    sidewalk: float
-
-    def node(self, i: int, j: int) -> np.ndarray:
-        return np.array([self.xs[i], self.ys[j]])
 
 
 @dataclass
@@ -141,194 +52,9 @@ def build_world(params: SimParams, seed: int) -> World:
                       params.road_width_m / 2, params.sidewalk_width_m)
     terrain = Terrain.random(rng, params.terrain_amplitude_m, params.terrain_wavelength_m)
     b = MeshBuilder()
-    _add_ground(b, grid, terrain, params)
-    _add_buildings(b, grid, terrain, params, rng)
-    slots = _add_street_furniture(b, grid, terrain, params, rng)
+    add_ground(b, grid, terrain, params)
+    add_buildings(b, grid, terrain, params, rng)
+    slots = add_street_furniture(b, grid, terrain, params, rng)
     world = World(grid, terrain, b.build(), slots)
     log.info("world: %d static triangles, %d car slots", len(world.static.triangles), len(slots))
     return world
-
-
-def _street_dist(v: np.ndarray, streets: np.ndarray) -> np.ndarray:
-    """Distance (m) from coordinates v (any shape) to the nearest street centreline in `streets`."""
-    return np.abs(np.subtract.outer(v, streets)).min(-1)
-
-
-def _breaks(lo: float, hi: float, cell: float, streets: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Sorted grid coordinates: a regular spacing plus every road/curb/sidewalk edge, so no cell straddles one."""
-    b = np.concatenate([np.arange(lo, hi + cell / 2, cell)] + [c + np.concatenate([edges, -edges]) for c in streets])
-    b = np.unique(np.round(b, 2))
-    return b[(b >= lo) & (b <= hi)]
-
-
-def _add_ground(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams) -> None:
-    """Height-field ground: road, a curb step up to the sidewalk, terrain beyond; extends margin_m past the town."""
-    curb = grid.road_half + 0.05
-    edges = np.array([grid.road_half, curb, grid.road_half + grid.sidewalk])
-    m = p.margin_m
-    xs = _breaks(grid.xs[0] - m, grid.xs[-1] + m, p.ground_cell_m, grid.xs, edges)
-    ys = _breaks(grid.ys[0] - m, grid.ys[-1] + m, p.ground_cell_m, grid.ys, edges)
-    X, Y = np.meshgrid(xs, ys, indexing="ij")
-    raised = (_street_dist(X, grid.xs) >= curb - 1e-6) & (_street_dist(Y, grid.ys) >= curb - 1e-6)
-    Z = terrain.height(X, Y) + p.curb_height_m * raised
-    ny = len(ys)
-    a = (np.arange(len(xs) - 1)[:, None] * ny + np.arange(ny - 1)[None, :]).ravel()
-    f = np.concatenate([np.column_stack([a, a + ny, a + ny + 1]), np.column_stack([a, a + ny + 1, a + 1])])
-    d = np.minimum(_street_dist((xs[:-1] + xs[1:]) / 2, grid.xs)[:, None],
-                   _street_dist((ys[:-1] + ys[1:]) / 2, grid.ys)[None, :]).ravel()
-    lab = np.where(d < grid.road_half, ROAD, np.where(d < grid.road_half + grid.sidewalk, SIDEWALK, TERRAIN))
-    b.add_raw(np.column_stack([X.ravel(), Y.ravel(), Z.ravel()]), f, np.tile(lab, 2))
-
-
-def _add_tree(b: MeshBuilder, terrain: Terrain, rng: np.random.Generator, x: float, y: float) -> None:
-    """A trunk (71) with an ellipsoid crown (70) whose base sits on the terrain at (x, y)."""
-    z = float(terrain.height(x, y))
-    trunk, r = rng.uniform(1.8, 3.5), rng.uniform(0.12, 0.3)
-    rad = rng.uniform(1.3, 3.2)
-    rz = rad * rng.uniform(0.8, 1.4)
-    b.add("cylinder", (x, y, z - 0.2), (r, r, trunk + 0.2 + 0.5 * rz), TRUNK)
-    crown = (x + rng.normal(0, 0.2), y + rng.normal(0, 0.2), z + trunk + 0.8 * rz)
-    b.add("sphere", crown, (rad * rng.uniform(0.85, 1.15), rad * rng.uniform(0.85, 1.15), rz), VEGETATION)
-
-
-def _add_buildings(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
-                   rng: np.random.Generator) -> None:
-    """Two rows of lots per block, one facing each long side; each lot a building or a yard."""
-    inset = grid.road_half + grid.sidewalk
-    for i in range(len(grid.xs) - 1):
-        for j in range(len(grid.ys) - 1):
-            x0, x1, y0, y1 = grid.xs[i] + inset, grid.xs[i + 1] - inset, grid.ys[j] + inset, grid.ys[j + 1] - inset
-            along_x = (x1 - x0) >= (y1 - y0)
-            a0, a1, b0, b1 = (x0, x1, y0, y1) if along_x else (y0, y1, x0, x1)
-            for side in (0, 1):
-                cut = a0
-                while a1 - cut > 6.0:
-                    w = rng.uniform(p.lot_min_m, p.lot_max_m)
-                    w = a1 - cut if a1 - cut - w < 6.0 else w
-                    _Lot(b, terrain, p, rng, (cut, cut + w), (b0, b1), side, along_x).fill()
-                    cut += w
-
-
-class _Lot:
-    """One lot: `a` runs along the street, `d` is depth from the front line into the block (metres)."""
-
-    def __init__(self, b: MeshBuilder, terrain: Terrain, p: SimParams, rng: np.random.Generator,
-                 a_span: tuple[float, float], b_span: tuple[float, float], side: int, along_x: bool):
-        self.b, self.terrain, self.p, self.rng, self.along_x = b, terrain, p, rng, along_x
-        self.a0, self.a1 = a_span
-        self.front, self.sign = (b_span[0], 1.0) if side == 0 else (b_span[1], -1.0)
-        self.half = (b_span[1] - b_span[0]) / 2
-
-    def xy(self, a: float, d: float) -> tuple[float, float]:
-        bb = self.front + self.sign * d
-        return (a, bb) if self.along_x else (bb, a)
-
-    def put(self, a: float, d: float, z: float, sa: float, sd: float, h: float, label: int) -> None:
-        """Box centred at (a, d) with extent sa along the street, sd in depth, height h from z."""
-        size = (sa, sd, h) if self.along_x else (sd, sa, h)
-        self.b.add("box", (*self.xy(a, d), z), size, label)
-
-    def fill(self) -> None:
-        if self.rng.random() < self.p.building_probability and self.half > 7.0:
-            self.building()
-        else:
-            self.yard()
-
-    def building(self) -> None:
-        rng, width = self.rng, self.a1 - self.a0
-        setback = rng.uniform(0.3, 4.0)
-        depth = (self.half - setback - 0.5) * rng.uniform(0.45, 1.0)
-        g0, g1 = rng.uniform(0, min(3.0, width / 4), 2)
-        w, ac = width - g0 - g1, self.a0 + g0 + (width - g0 - g1) / 2
-        h = np.exp(rng.uniform(np.log(self.p.building_min_height_m), np.log(self.p.building_max_height_m)))
-        corners = [self.xy(a, d) for a in (ac - w / 2, ac + w / 2) for d in (setback, setback + depth)]
-        zs = [float(self.terrain.height(x, y)) for x, y in corners]
-        zb, hb = min(zs) - 0.5, h + max(zs) - min(zs) + 0.5
-        self.put(ac, setback + depth / 2, zb, w, depth, hb, BUILDING)
-        if rng.random() < 0.35 and w > 8 and depth > 8:  # set-back upper storeys
-            ins, side_in = rng.uniform(1.5, 4.0), rng.uniform(0.5, 3.0)
-            self.put(ac, setback + ins + (depth - ins) / 2, zb + hb, w - 2 * side_in, depth - ins,
-                     rng.uniform(3.0, 8.0), BUILDING)
-        if rng.random() < 0.3 and setback > 1.5:  # porch or bay window
-            pr = rng.uniform(0.8, min(2.0, setback - 0.3))
-            self.put(ac + rng.uniform(-0.3, 0.3) * w, setback - pr / 2, zb, rng.uniform(0.2, 0.5) * w, pr,
-                     rng.uniform(3.0, min(hb, 8.0)), BUILDING)
-        elif rng.random() < 0.3 and setback > 1.1:  # balconies, one slab per floor
-            floor = rng.uniform(2.8, 3.5)
-            for k in range(1, min(int(h / floor), 8)):
-                self.put(ac, setback - 0.5, zb + 0.5 + k * floor, 0.6 * w, 1.0, 0.15, BUILDING)
-
-    def yard(self) -> None:
-        rng, width = self.rng, self.a1 - self.a0
-        ac, z = (self.a0 + self.a1) / 2, float(self.terrain.height(*self.xy((self.a0 + self.a1) / 2, 1.0)))
-        for _ in range(rng.integers(0, 4)):
-            _add_tree(self.b, self.terrain, rng, *self.xy(rng.uniform(self.a0 + 1, self.a1 - 1),
-                                                          rng.uniform(2.0, max(self.half - 2.0, 2.5))))
-        r = rng.random()
-        if r < 0.6:
-            self.put(ac, rng.uniform(0.2, 0.8), z - 0.2, width - 0.4, 0.05, rng.uniform(1.0, 2.0), FENCE)
-        elif r < 0.8:
-            self.put(ac, 0.8, z - 0.2, width - 0.6, 0.8, rng.uniform(0.9, 1.6), VEGETATION)  # hedge
-        if rng.random() < 0.5:
-            self.put(self.a0 + 0.1, self.half / 2, z - 0.2, 0.05, self.half - 1.0, rng.uniform(1.0, 2.0), FENCE)
-
-
-def _street_sides(grid: StreetGrid):
-    """(origin on the centreline, unit direction, outward unit normal, length) of every sidewalk segment."""
-    inset = grid.road_half + grid.sidewalk
-    for axis, (along, across) in enumerate(((grid.ys, grid.xs), (grid.xs, grid.ys))):
-        u = np.array([0.0, 1.0]) if axis == 0 else np.array([1.0, 0.0])
-        for c in across:
-            for lo, hi in zip(along[:-1], along[1:]):
-                o = np.array([c, lo + inset]) if axis == 0 else np.array([lo + inset, c])
-                for sgn in (-1.0, 1.0):
-                    yield o, u, sgn * u[::-1], hi - lo - 2 * inset
-
-
-def _add_street_furniture(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
-                          rng: np.random.Generator) -> np.ndarray:
-    """Street lights, signs, street trees along every sidewalk and trees in the margin; returns car slots (S,6)."""
-    rh, slots = grid.road_half, []
-    for o, u, n, length in _street_sides(grid):
-        def at(a: float, lat: float) -> tuple[float, float, float]:
-            x, y = o + a * u + lat * n
-            return x, y, float(terrain.height(x, y))
-
-        a = rng.uniform(2.0, p.pole_spacing_m)
-        while a < length - 2.0:
-            x, y, z = at(a, rh + 0.4)
-            h = rng.uniform(6.0, 9.0)
-            b.add("cylinder", (x, y, z), (0.12, 0.12, h), POLE)
-            b.add("box", at(a, rh - 0.4)[:2] + (z + h - 0.2,), (1.6, 0.15, 0.15), POLE, np.arctan2(n[1], n[0]))
-            a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
-        for a in (1.0, length - 1.0):
-            if rng.random() < p.sign_probability:
-                x, y, z = at(a, rh + 0.3)
-                b.add("cylinder", (x, y, z), (0.04, 0.04, 2.8), POLE)
-                b.add("box", (x, y, z + 2.1), (0.04, rng.uniform(0.5, 0.9), 0.7), SIGN, np.arctan2(u[1], u[0]))
-        if rng.random() < p.street_tree_probability:
-            a = rng.uniform(3.0, 8.0)
-            while a < length - 3.0:
-                _add_tree(b, terrain, rng, *at(a, rh + 0.65 * grid.sidewalk)[:2])
-                a += rng.uniform(7.0, 14.0)
-        if rng.random() < p.parking_side_probability:
-            a = rng.uniform(6.0, 10.0)
-            while a < length - 6.0:
-                car_len, car_w = rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.95)
-                yaw = np.arctan2(u[1], u[0]) + np.pi * (rng.random() < 0.5) + rng.normal(0, 0.03)
-                slots.append((*at(a + car_len / 2, rh - 1.1), yaw, car_len, car_w))
-                a += car_len + rng.uniform(0.8, 2.5)
-    _add_margin_trees(b, grid, terrain, p, rng)
-    return np.array(slots, dtype=float).reshape(-1, 6)
-
-
-def _add_margin_trees(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
-                      rng: np.random.Generator) -> None:
-    """Scattered trees in the open land around the town, off the roads."""
-    m, keep_off = p.margin_m, grid.road_half + grid.sidewalk + 1.0
-    for _ in range(p.margin_trees):
-        x = rng.uniform(grid.xs[0] - m, grid.xs[-1] + m)
-        y = rng.uniform(grid.ys[0] - m, grid.ys[-1] + m)
-        inside = grid.xs[0] < x < grid.xs[-1] and grid.ys[0] < y < grid.ys[-1]
-        if not inside and min(_street_dist(x, grid.xs), _street_dist(y, grid.ys)) > keep_off:
-            _add_tree(b, terrain, rng, x, y)

@@ -1,0 +1,3 @@
+# Odometry and keyframe graph only: the "before" trajectory, for comparisons.
+loop_closure:
+  enabled: false
