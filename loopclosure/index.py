@@ -67,7 +67,8 @@ class DescriptorIndex:
         self._keys.append(key)
         self._descriptions.append(description)
 
-    def _eligible(self, keyframe_id: int, stamp: float) -> np.ndarray:
+    def eligible(self, keyframe_id: int, stamp: float) -> np.ndarray:
+        """(len,) bool: which stored entries a query by `keyframe_id` at `stamp` (s) may match."""
         ids = np.asarray(self._ids)
         stamps = np.asarray(self._stamps)
         return (keyframe_id - ids > self.exclusion_keyframes) & (stamp - stamps >= self.exclusion_seconds)
@@ -106,7 +107,7 @@ class DescriptorIndex:
         """Loop candidates for keyframe `keyframe_id` at `stamp` (s), nearest first; [] if none eligible."""
         if not self._ids:
             return []
-        mask = self._eligible(keyframe_id, stamp)
+        mask = self.eligible(keyframe_id, stamp)
         if not mask.any():
             return []
         key = np.asarray(description.key, dtype=np.float32).ravel()

@@ -83,8 +83,10 @@ class VerificationConfig(Section):
     structure_max_normal_z: float = Field(0.7, gt=0, le=1, description="points with |normal z| below are structure")
     min_structure_fitness: float = Field(0.4, ge=0, le=1, description="fitness of walls/poles alone; ground aligns anywhere")
     min_points: int = Field(100, ge=1, description="maps with fewer points are rejected")
+    information_scale: float = Field(100.0, gt=0, description="GICP Hessian per inlier, times this: an "
+                                     "effective number of independent points (the raw Hessian is overconfident)")
     min_information: float = Field(1.0, gt=0, description="eigenvalue floor of the loop information")
-    max_information: float = Field(1e4, gt=0, description="eigenvalue cap of the loop information")
+    max_information: float = Field(1e5, gt=0, description="eigenvalue cap of the loop information (~3 mm, 0.2 deg)")
     max_correction_m: float | None = Field(None, description="reject if ICP moved this far from its guess")
     max_correction_deg: float | None = None
 
@@ -92,8 +94,8 @@ class VerificationConfig(Section):
 class PoseGraphConfig(Section):
     odom_trans_sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per keyframe step (floor)")
     odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="... plus this much per metre travelled")
-    odom_rot_sigma_deg: float = Field(0.2, gt=0, description="odometry rotation sigma per step (floor)")
-    odom_rot_sigma_deg_per_m: float = Field(0.1, ge=0, description="... plus this much per metre travelled")
+    odom_rot_sigma_deg: float = Field(0.05, gt=0, description="odometry rotation sigma per step (floor)")
+    odom_rot_sigma_deg_per_m: float = Field(0.02, ge=0, description="... plus this much per metre travelled")
     robust_kernel: Literal["cauchy", "huber", "tukey", "geman-mcclure"] = "cauchy"
     kernel_width: float = Field(3.0, gt=0, description="robust kernel width in whitened (sigma) units")
     extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")

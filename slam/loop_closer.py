@@ -71,9 +71,9 @@ class LoopCloser:
             description = self.descriptor.describe(kf.local_map)
         with self.timer("retrieval"):
             candidates = self.index.query(kf.id, kf.stamp, description)
-            self.index.add(kf.id, kf.stamp, description)
-        self.keyframes.append(kf)
         self._record_query(kf, candidates)
+        self.index.add(kf.id, kf.stamp, description)
+        self.keyframes.append(kf)
         records = []
         for cand in candidates[: self.config.max_verifications]:
             if cand.distance > self.config.max_descriptor_distance:
@@ -91,10 +91,8 @@ class LoopCloser:
         return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result)
 
     def _record_query(self, kf: Keyframe, candidates: list[LoopCandidate]) -> None:
-        eligible = [k.scan for k in self.keyframes[:-1]
-                    if kf.id - k.id > self.config.exclusion_keyframes
-                    and kf.stamp - k.stamp >= self.config.exclusion_seconds]
-        upto = max(eligible) if eligible else -1
+        eligible = np.flatnonzero(self.index.eligible(kf.id, kf.stamp))
+        upto = self.keyframes[eligible[-1]].scan if eligible.size else -1
         if candidates:
             best = candidates[0]
             self.queries.append(RetrievalRecord(kf.scan, self.keyframes[best.match].scan, best.distance, upto))

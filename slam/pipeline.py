@@ -59,6 +59,7 @@ class SlamPipeline:
         self.scan_keyframe: list[int] = []  # keyframe each scan hangs from
         self.loops: list[LoopRecord] = []
         self._pending: list[tuple[Keyframe, float]] = []  # keyframes waiting for their local map
+        self._leading_skips = 0
 
     def process_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
         """Register one scan (sensor frame), update the keyframe graph, close loops."""
@@ -73,8 +74,9 @@ class SlamPipeline:
         if self.selector.is_keyframe(odom.T_world_scan):
             self.selector.accept(odom.T_world_scan)
             result.keyframe = self._new_keyframe(index, stamp, odom.T_world_scan)
-        self.odom_poses.append(odom.T_world_scan)
-        self.scan_keyframe.append(self.keyframes[-1].id)
+        for _ in range(1 + (self._leading_skips if not self.odom_poses else 0)):
+            self.odom_poses.append(odom.T_world_scan)
+            self.scan_keyframe.append(self.keyframes[-1].id)
         while self._pending and self.local_map.ready(self._pending[0][1]):
             result.loops.extend(self._finish_keyframe(*self._pending.pop(0)))
         return result
@@ -91,13 +93,18 @@ class SlamPipeline:
             kf.local_map = self.local_map.build(kf.T_odom, centre)
         return self._close_loops(kf)
 
-    def skip_scan(self, index: int) -> None:
-        """A scan could not be read: predict its pose (constant velocity) so outputs stay aligned."""
-        if self.odom_poses:
-            prev = self.odom_poses[-1]
-            delta = geometry.inv(self.odom_poses[-2]) @ prev if len(self.odom_poses) > 1 else np.eye(4)
-            self.odom_poses.append(prev @ delta)
-            self.scan_keyframe.append(self.keyframes[-1].id)
+    def skip_scan(self, index: int) -> bool:
+        """A scan could not be read: give it a predicted pose (constant velocity) so outputs stay
+        aligned with scan indices. Returns False for scans before the first readable one, which
+        get the first pose once it exists."""
+        if not self.odom_poses:
+            self._leading_skips += 1
+            return False
+        prev = self.odom_poses[-1]
+        delta = geometry.inv(self.odom_poses[-2]) @ prev if len(self.odom_poses) > 1 else np.eye(4)
+        self.odom_poses.append(prev @ delta)
+        self.scan_keyframe.append(self.keyframes[-1].id)
+        return True
 
     def _new_keyframe(self, index: int, stamp: float, T_odom: np.ndarray) -> Keyframe:
         """Add the keyframe to the graph now; its local map (and loop search) waits for later scans."""

@@ -38,6 +38,27 @@ def _stamps(dataset: Dataset, rate_hz: float) -> np.ndarray:
     return np.asarray(stamps, dtype=float)
 
 
+def _step(dataset: Dataset, i: int, pipeline: SlamPipeline, writer: ResultsWriter, stamps: np.ndarray,
+          config: SlamConfig) -> int:
+    """Process scan i and write what it produced; returns 1 if the scan was unusable and skipped."""
+    try:
+        frame = dataset[i]
+    except BadScanError as e:
+        logger.warning("skipping scan %d: %s", i, e)
+        if pipeline.skip_scan(i):
+            writer.write_odometry(pipeline.odom_poses[-1])
+        return 1
+    before = len(pipeline.odom_poses)
+    result = pipeline.process_scan(i, frame, float(stamps[i]))
+    for T in pipeline.odom_poses[before:]:  # leading skipped scans get the first pose
+        writer.write_odometry(T)
+    for rec in result.loops:
+        writer.write_loop(rec)
+    if result.keyframe is not None and result.keyframe.id % config.output.flush_every_keyframes == 0:
+        writer.flush_poses(pipeline.scan_poses(), stamps)
+    return 0
+
+
 def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = None,
                  progress: bool = True, max_scans: int | None = None) -> RunSummary:
     """Run SLAM over `dataset`, writing the results folder as it goes; returns a summary."""
@@ -53,21 +74,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     bar = tqdm(range(n), desc=f"pse-slam {dataset.name}", unit="scan", disable=not progress, dynamic_ncols=True)
     try:
         for i in bar:
-            try:
-                frame = dataset[i]
-            except BadScanError as e:
-                logger.warning("skipping scan %d: %s", i, e)
-                skipped += 1
-                pipeline.skip_scan(i)
-                if pipeline.odom_poses:
-                    writer.write_odometry(pipeline.odom_poses[-1])
-                continue
-            result = pipeline.process_scan(i, frame, float(stamps[i]))
-            writer.write_odometry(result.T_odom)
-            for rec in result.loops:
-                writer.write_loop(rec)
-            if result.keyframe is not None and result.keyframe.id % config.output.flush_every_keyframes == 0:
-                writer.flush_poses(pipeline.scan_poses(), stamps)
+            skipped += _step(dataset, i, pipeline, writer, stamps, config)
             bar.set_postfix(kf=len(pipeline.keyframes), loops=pipeline.graph.num_loops)
         if not pipeline.odom_poses:
             raise BadScanError(getattr(dataset, "root", dataset.name), "no readable scan in the sequence")
@@ -76,10 +83,14 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
         poses = pipeline.scan_poses()
         writer.flush_poses(poses, stamps)
         pipeline.graph.write_g2o(folder / "graph.g2o")
-        wall = time.perf_counter() - start
-        metrics = run_metrics(pipeline, dataset, poses, stamps, skipped, wall)
+        metrics = run_metrics(pipeline, dataset, poses, stamps, skipped, time.perf_counter() - start)
         metrics["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         writer.write_json("metrics.json", metrics)
+    except KeyboardInterrupt:
+        if pipeline.odom_poses:  # keep the optimised poses of what was processed
+            writer.flush_poses(pipeline.scan_poses(), stamps)
+            pipeline.graph.write_g2o(folder / "graph.g2o")
+        raise
     finally:
         bar.close()
         writer.close()

@@ -61,12 +61,13 @@ def test_bad_scans_are_skipped_and_counted(tiny_world, tmp_path):
     nan_scan = velodyne / "000011.bin"
     n = nan_scan.stat().st_size // 16
     np.full((n, 4), np.nan, np.float32).tofile(nan_scan)
+    (velodyne / "000000.bin").write_bytes(b"")  # an empty first scan: outputs must still align
     (data / "sequences" / "00" / "labels").rename(data / "sequences" / "00" / "labels_off")
     out = tmp_path / "res"
     res = _invoke("run", data, "-s", "00", "-o", out, "--no-progress")
     assert res.exit_code == 0, res.output
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["skipped_scans"] == 2
+    assert metrics["skipped_scans"] == 3
     assert np.loadtxt(out / "poses_kitti.txt").shape == (TINY.num_scans, 12)
     assert np.loadtxt(out / "odometry_kitti.txt").shape == (TINY.num_scans, 12)
 
