@@ -53,6 +53,13 @@ def iterate(dataset: Dataset) -> Iterator[Frame]:
         yield dataset[i]
 
 
+def checked_index(index: int, length: int) -> int:
+    """`index` as a position in [0, length) (negative counts from the end); IndexError outside."""
+    if not -length <= index < length:
+        raise IndexError(index)
+    return index % length
+
+
 def check_points(points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
     """Validate a scan: returns ((M,3) float64 finite points, (N,) bool mask of the rows kept).
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slam.datasets.base import Frame, check_points, normalise_times
+from slam.datasets.base import Frame, check_points, checked_index, normalise_times
 from slam.datasets.kitti import read_bin
 from slam.errors import BadScanError, DataError, DependencyError
 
@@ -94,9 +94,7 @@ class FolderDataset:
         return len(self.scan_files)
 
     def __getitem__(self, index: int) -> Frame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(index)
-        index %= len(self)
+        index = checked_index(index, len(self))
         path = self.scan_files[index]
         if path.suffix.lower() == ".bin":
             raw, times = read_bin(path), None

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from slam import geometry
-from slam.datasets.base import Frame, check_points
+from slam.datasets.base import Frame, check_points, checked_index
 from slam.datasets.poses_io import read_kitti_poses
 from slam.errors import BadScanError, DataError
 
@@ -137,9 +137,7 @@ class KittiDataset:
         return len(self.scan_files)
 
     def __getitem__(self, index: int) -> Frame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(index)
-        index %= len(self)
+        index = checked_index(index, len(self))
         path = self.scan_files[index]
         raw = read_bin(path)
         points, keep = check_points(raw, str(path))

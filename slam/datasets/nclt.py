@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from slam.datasets.base import Frame, check_points
+from slam.datasets.base import Frame, check_points, checked_index
 from slam.errors import BadScanError, DataError
 
 log = logging.getLogger(__name__)
@@ -116,9 +116,7 @@ class NcltDataset:
         return len(self.scan_files)
 
     def __getitem__(self, index: int) -> Frame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(index)
-        index %= len(self)
+        index = checked_index(index, len(self))
         path = self.scan_files[index]
         points, _ = check_points(read_velodyne_sync(path), str(path))
         return Frame(index=index, points=points * np.array([1.0, -1.0, -1.0]), stamp=self.utimes[index] / 1e6)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from slam.datasets.base import Frame, check_points, normalise_times
+from slam.datasets.base import Frame, check_points, checked_index, normalise_times
 from slam.errors import BadScanError, DataError, DependencyError
 
 log = logging.getLogger(__name__)
@@ -126,9 +126,7 @@ class RosbagDataset:
         return len(self._index)
 
     def __getitem__(self, index: int) -> Frame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(index)
-        index %= len(self)
+        index = checked_index(index, len(self))
         t_ns, stamp_ns, rank = self._index[index]
         # Messages sharing a record time come back in bag order; pick ours by its rank among them.
         found = list(self._reader.messages(connections=self._connections, start=t_ns, stop=t_ns + 1))
