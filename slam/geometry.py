@@ -96,6 +96,16 @@ def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, alphas: np.ndarray) -> n
     return out
 
 
+def blend(T_a: np.ndarray, T_b: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(N,4,4) element-wise interpolation of (N,4,4) stacks: rotation along the geodesic from
+    R_a to R_b, translation linear; alpha (N,) in [0, 1] (0 gives T_a)."""
+    rel = Rotation.from_matrix(np.swapaxes(T_a[:, :3, :3], 1, 2) @ T_b[:, :3, :3]).as_rotvec()
+    out = np.tile(np.eye(4), (len(T_a), 1, 1))
+    out[:, :3, :3] = T_a[:, :3, :3] @ Rotation.from_rotvec(rel * alpha[:, None]).as_matrix()
+    out[:, :3, 3] = (1 - alpha)[:, None] * T_a[:, :3, 3] + alpha[:, None] * T_b[:, :3, 3]
+    return out
+
+
 def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | None) -> tuple:
     """Keep the first point of every occupied voxel of edge `voxel` (m).
 

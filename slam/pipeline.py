@@ -146,8 +146,14 @@ class SlamPipeline:
         return np.stack([est[k.id] for k in self.keyframes])
 
     def scan_poses(self) -> np.ndarray:
-        """(N,4,4) optimised per-scan poses: keyframe pose @ the scan's odometry pose relative to it."""
+        """(N,4,4) optimised per-scan poses: the odometry pose of each scan, corrected by the
+        loop-closure correction (optimised @ inv(odometry)) of the keyframes on either side of it,
+        blended by where the scan lies between them, so corrections do not jump at keyframes."""
         kf_opt = self.keyframe_poses()
-        kf_odom_inv = geometry.inv(np.stack([k.T_odom for k in self.keyframes]))
-        idx = np.asarray(self.scan_keyframe)
-        return kf_opt[idx] @ kf_odom_inv[idx] @ np.stack(self.odom_poses)
+        corr = kf_opt @ geometry.inv(np.stack([k.T_odom for k in self.keyframes]))
+        kf_scan = np.array([k.scan for k in self.keyframes], dtype=float)
+        a = np.asarray(self.scan_keyframe)
+        b = np.minimum(a + 1, len(self.keyframes) - 1)
+        span = kf_scan[b] - kf_scan[a]
+        alpha = np.clip((np.arange(len(a)) - kf_scan[a]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+        return geometry.blend(corr[a], corr[b], np.where(span > 0, alpha, 0.0)) @ np.stack(self.odom_poses)

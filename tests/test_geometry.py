@@ -1,0 +1,35 @@
+"""SE(3) helpers."""
+import numpy as np
+
+from slam import geometry as g
+
+
+def _random_pose(rng):
+    axis = rng.normal(size=3)
+    from scipy.spatial.transform import Rotation
+
+    return g.make(Rotation.from_rotvec(axis / np.linalg.norm(axis) * rng.uniform(0, 3)).as_matrix(), rng.normal(size=3) * 10)
+
+
+def test_inverse_and_kitti_rows_round_trip():
+    rng = np.random.default_rng(0)
+    T = np.stack([_random_pose(rng) for _ in range(5)])
+    assert np.allclose(g.inv(T) @ T, np.eye(4), atol=1e-12)
+    assert np.allclose(g.from_kitti_rows(g.to_kitti_rows(T)), T)
+    assert np.allclose(g.from_xyz_quat(g.to_xyz_quat(T[0])), T[0])
+
+
+def test_blend_ends_and_midpoint():
+    A = np.stack([g.make(g.rot_z(0.2), [0, 0, 0])] * 3)
+    B = np.stack([g.make(g.rot_z(0.6), [2, 4, 0])] * 3)
+    out = g.blend(A, B, np.array([0.0, 0.5, 1.0]))
+    assert np.allclose(out[0], A[0]) and np.allclose(out[2], B[0])
+    assert np.isclose(g.yaw_of(out[1]), 0.4) and np.allclose(out[1][:3, 3], [1, 2, 0])
+
+
+def test_voxel_downsample_keeps_one_point_per_voxel_with_its_label():
+    pts = np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [1.5, 0.1, 0.1], [-0.1, 0.0, 0.0]])
+    labels = np.array([1, 2, 3, 4])
+    kept, kept_labels, idx = g.voxel_downsample(pts, 1.0, labels)
+    assert len(kept) == 3 and set(kept_labels) <= {1, 2, 3, 4}
+    assert np.array_equal(pts[idx], kept) and np.array_equal(labels[idx], kept_labels)
