@@ -2,7 +2,7 @@
 data:
   max_range: 100.0
   min_range: 2.0
-  azimuth_timestamps: auto   # KITTI has no per-point times: derive them from azimuth to deskew
+  azimuth_timestamps: always # real KITTI scans are not motion-compensated: derive times from azimuth to deskew
 keyframes:
   distance_m: 2.0
   angle_deg: 20.0

@@ -20,9 +20,10 @@ class DataConfig(Section):
     max_range: float = Field(100.0, gt=0, description="points farther than this (m) are ignored")
     min_range: float = Field(2.0, ge=0, description="points nearer than this (m) are ignored (the car itself)")
     deskew: bool = Field(True, description="motion-compensate scans to mid-sweep when per-point times exist")
-    azimuth_timestamps: Literal["auto", "on", "off"] = Field(
+    azimuth_timestamps: Literal["auto", "always", "never"] = Field(
         "auto", description="derive per-point times from azimuth when the format has none (spinning "
-                            "LiDAR, sweep cut behind the sensor); auto: for readers that declare it (KITTI)")
+                            "LiDAR, sweep cut behind the sensor); auto: when the data declares it (a simulated "
+                            "world.json); always for real KITTI")
     scan_rate_hz: float = Field(10.0, gt=0, description="assumed rate when the dataset has no timestamps")
 
 

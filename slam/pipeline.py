@@ -30,9 +30,9 @@ class ScanResult:
 
 
 def resolve_azimuth_times(config: SlamConfig, dataset) -> bool:
-    """config.data.azimuth_timestamps: on / off, or auto = what the reader declares (`azimuth_times`)."""
+    """config.data.azimuth_timestamps: always / never, or auto = what the reader declares (`azimuth_times`)."""
     mode = config.data.azimuth_timestamps
-    return mode == "on" or (mode == "auto" and bool(getattr(dataset, "azimuth_times", False)))
+    return mode == "always" or (mode == "auto" and bool(getattr(dataset, "azimuth_times", False)))
 
 
 class SlamPipeline:

@@ -311,3 +311,15 @@ def test_real_kitti00_scans(real_kitti00: Path) -> None:
     T = geometry.inv(ds.gt_poses[0]) @ ds.gt_poses[6]
     assert T[0, 3] > 5.0 and abs(T[2, 3]) < 0.5
     np.testing.assert_allclose(ds.to_gt_frame(ds.gt_poses), read_kitti_poses(tmp_path / "poses" / "00.txt"), atol=1e-9)
+
+
+def test_kitti_declares_motion_distortion_only_from_world_json(tmp_path: Path) -> None:
+    seq = tmp_path / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    np.ones((10, 4), np.float32).tofile(seq / "velodyne" / "000000.bin")
+    (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is False  # real KITTI: not assumed
+    (seq / "world.json").write_text('{"params": {"motion_distortion": true}}')
+    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is True
+    (seq / "world.json").write_text("{not json")
+    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is False

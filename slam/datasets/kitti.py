@@ -7,6 +7,7 @@ Velodyne frame on load, T_velo = inv(Tr) @ T_cam @ Tr, and back by `to_gt_frame`
 """
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -87,14 +88,26 @@ def _sequence_dir(data_dir: Path, sequence: str | None) -> Path:
     return root / name
 
 
+def _declares_distortion(path: Path) -> bool:
+    """Whether a simulator's world.json says the scans are motion-distorted (sweep not compensated)."""
+    if not path.is_file():
+        return False
+    try:
+        return bool(json.loads(path.read_text()).get("params", {}).get("motion_distortion", False))
+    except (ValueError, AttributeError):
+        log.warning("%s: unreadable, assuming scans are not motion-distorted", path)
+        return False
+
+
 class KittiDataset:
     """Lazy KITTI odometry sequence; Frame.points in the Velodyne frame, stamps from times.txt (s).
 
-    KITTI scans carry no per-point times but come from an HDL-64E whose sweep is cut behind the car,
-    with ground truth at mid-sweep; `azimuth_times` tells the pipeline it may derive them.
+    KITTI scans carry no per-point times. `azimuth_times` tells the pipeline whether they may be
+    derived from azimuth (a spinning sensor whose sweep is cut behind it, ground truth at
+    mid-sweep): true only when the sequence's `world.json` (written by `pse-slam simulate`) says
+    its scans are motion-distorted. For real KITTI set `data.azimuth_timestamps: always`; deskewing
+    scans that were never distorted would distort them, so nothing is assumed by default.
     """
-
-    azimuth_times = True
 
     def __init__(self, data_dir: str | Path, sequence: str | None = None, correct: bool = False):
         """correct: apply kiss-icp's 0.205 deg vertical correction to every scan (off by default)."""
@@ -110,6 +123,7 @@ class KittiDataset:
         self.Tr_inv = np.linalg.inv(self.Tr)
         self._stamps = self._read_times(self.seq_dir / "times.txt")
         self.gt_poses = self._read_gt()
+        self.azimuth_times = _declares_distortion(self.seq_dir / "world.json")
 
     def _read_times(self, path: Path) -> np.ndarray | None:
         if not path.is_file():
