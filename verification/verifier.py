@@ -134,45 +134,16 @@ class Verifier:
 
 def get_verifier(config: Any = None, /, **params) -> Verifier:
     """A Verifier from a config section (anything with `model_dump()`, e.g. pydantic) and/or flat
-    keyword values; keywords win. Unknown names raise ConfigError. See `build_verifier` for names."""
+    keyword values; keywords win. Each name goes to the stage whose constructor takes it
+    (`Registration`, `Acceptance` or `Verifier`); unknown names raise ConfigError."""
     values = dict(config.model_dump()) if config is not None else {}
     values.update(params)
-    known = set(inspect.signature(build_verifier).parameters) | set(inspect.signature(Verifier).parameters)
-    unknown = sorted(set(values) - known - {"verifier_params", "registration", "acceptance"})
+    stages = {cls: set(inspect.signature(cls).parameters) - {"registration", "acceptance"}
+              for cls in (Registration, Acceptance, Verifier)}
+    unknown = sorted(set(values) - set().union(*stages.values()))
     if unknown:
         from slam.errors import ConfigError
 
         raise ConfigError(f"verification: unknown parameter(s) {', '.join(unknown)}")
-    return build_verifier(**values)
-
-
-def build_verifier(
-    voxel_size: float = 0.5,
-    max_correspondence_distance: float = 1.0,
-    coarse_correspondence_distances: tuple[float, ...] = (5.0, 2.5),
-    registration_type: str = "GICP",
-    coarse_registration_type: str = "PLANE_ICP",
-    num_threads: int = 2,
-    inlier_distance: float = 0.5,
-    overlap_voxel: float = 1.0,
-    min_fitness: float = 0.5,
-    max_rmse: float = 0.35,
-    min_overlap: float = 0.3,
-    structure_max_normal_z: float = 0.7,
-    min_structure_fitness: float = 0.4,
-    min_points: int = 100,
-    **verifier_params,
-) -> Verifier:
-    """A Verifier from flat config values (the remaining keywords go to `Verifier`)."""
-    registration = Registration(
-        voxel_size=voxel_size, max_correspondence_distance=max_correspondence_distance,
-        coarse_correspondence_distances=coarse_correspondence_distances,
-        registration_type=registration_type, coarse_registration_type=coarse_registration_type,
-        num_threads=num_threads,
-    )
-    acceptance = Acceptance(
-        inlier_distance=inlier_distance, overlap_voxel=overlap_voxel, min_fitness=min_fitness,
-        max_rmse=max_rmse, min_overlap=min_overlap, structure_max_normal_z=structure_max_normal_z,
-        min_structure_fitness=min_structure_fitness, min_points=min_points,
-    )
-    return Verifier(registration, acceptance, **verifier_params)
+    kwargs = {cls: {k: v for k, v in values.items() if k in names} for cls, names in stages.items()}
+    return Verifier(Registration(**kwargs[Registration]), Acceptance(**kwargs[Acceptance]), **kwargs[Verifier])
