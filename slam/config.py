@@ -63,7 +63,7 @@ class LoopClosureConfig(Section):
     scan_context: ScanContextConfig = ScanContextConfig()
     num_candidates: int = Field(10, ge=1, description="nearest keys re-ranked by the full distance")
     max_verifications: int = Field(2, ge=1, description="best candidates per query sent to ICP")
-    max_descriptor_distance: float = Field(0.45, gt=0, description="candidates farther are not verified")
+    max_descriptor_distance: float = Field(0.5, gt=0, description="candidates farther are not verified")
     exclusion_seconds: float = Field(30.0, ge=0, description="only entries older than this are searched")
     exclusion_keyframes: int = Field(50, ge=0, description="... and not within this many recent keyframes")
 
