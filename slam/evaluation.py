@@ -85,13 +85,10 @@ def _check(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _orthonormalise(poses: np.ndarray) -> np.ndarray:
     """Copy with each rotation projected onto SO(3): text files round R, and evo rejects that."""
-    U, _, Vt = np.linalg.svd(poses[:, :3, :3])
-    R = U @ Vt
-    R[np.linalg.det(R) < 0] *= -1.0  # a reflection is no pose; the projection keeps it proper
-    if np.abs(R - poses[:, :3, :3]).max() > 1e-3:
-        logger.warning("rotations deviate from SO(3) by up to %.3g; projected", np.abs(R - poses[:, :3, :3]).max())
-    out = poses.copy()
-    out[:, :3, :3] = R
+    out = geometry.orthonormalize(poses)
+    deviation = np.abs(out[:, :3, :3] - poses[:, :3, :3]).max()
+    if deviation > 1e-3:
+        logger.warning("rotations deviate from SO(3) by up to %.3g; projected", deviation)
     return out
 
 

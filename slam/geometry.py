@@ -27,6 +27,17 @@ def make(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray
     return T
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Copy of one (4,4) or a stack (N,4,4) of transforms with each rotation projected onto SO(3)
+    (the nearest proper rotation): rounded text files and chained products drift off it."""
+    U, _, Vt = np.linalg.svd(T[..., :3, :3])
+    R = U @ Vt
+    R[np.linalg.det(R) < 0] *= -1.0  # a reflection is no pose; keep the projection proper
+    out = np.array(T, dtype=float, copy=True)
+    out[..., :3, :3] = R
+    return out
+
+
 def rot_z(yaw: float) -> np.ndarray:
     """(3,3) rotation about +z by yaw radians."""
     c, s = np.cos(yaw), np.sin(yaw)

@@ -9,11 +9,10 @@ import numpy as np
 from loopclosure.descriptors import get_descriptor
 from loopclosure.index import DescriptorIndex
 from loopclosure.types import LoopCandidate
-from slam import geometry
 from slam.config import LoopClosureConfig, VerificationConfig
 from slam.keyframes import Keyframe
 from slam.timing import StageTimer
-from verification.initial_guess import initial_guesses
+from verification.initial_guess import graph_guess, initial_guesses
 from verification.types import VerificationResult
 from verification.verifier import get_verifier
 
@@ -83,7 +82,7 @@ class LoopCloser:
 
     def _verify(self, kf: Keyframe, cand: LoopCandidate, graph_pose) -> LoopRecord:
         match = self.keyframes[cand.match]
-        T_guess = geometry.inv(graph_pose(match.id)) @ graph_pose(kf.id)
+        T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id))
         with self.timer("verification"):
             result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw),
                                           keys=(kf.id, match.id))

@@ -55,7 +55,7 @@ class KissOdometry:
         sensor, as KITTI's ground truth is.
         """
         if timestamps is not None and self._deskew and len(timestamps) == len(points):
-            delta = _orthonormal(self._kiss.last_delta)
+            delta = geometry.orthonormalize(self._kiss.last_delta)  # Sophus rejects drifted rotations
             at_end = self._deskewer.preprocess(points, timestamps, delta)
             half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
             points = geometry.transform_points(half, at_end)
@@ -72,11 +72,3 @@ def azimuth_timestamps(points: np.ndarray) -> np.ndarray:
     (Velodyne HDL-64E in KITTI): t = (pi - atan2(y, x)) / 2pi, so t = 0.5 straight ahead.
     """
     return (np.pi - np.arctan2(points[:, 1], points[:, 0])) / (2.0 * np.pi)
-
-
-def _orthonormal(T: np.ndarray) -> np.ndarray:
-    """T with its rotation re-orthonormalised (Sophus rejects drifted rotations)."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = T.copy()
-    out[:3, :3] = U @ Vt
-    return out
