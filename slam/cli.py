@@ -178,3 +178,168 @@ def dump_config_cmd(config: Optional[Path] = typer.Option(None, "--config", "-c"
     from slam.config import dump_config, load_config
 
     typer.echo(dump_config(load_config(config)), nl=False)
+
+
+# --- pse-slam bench: benchmarks (logic in slam/bench_places.py) ---
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (place recognition).")
+app.add_typer(bench_app, name="bench")
+
+
+def _csv_list(text: Optional[str], kind=float):
+    """'0,2,4' -> [0.0, 2.0, 4.0]; None stays None (the setup's default)."""
+    if text is None:
+        return None
+    try:
+        return [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"expected comma-separated {kind.__name__} values, got {text!r}") from None
+
+
+@bench_app.command("places")
+@user_errors
+def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", help="results folder (default "
+                                                       "results/bench_places/<time>); an existing one resumes"),
+                 seeds: Optional[str] = typer.Option(None, help="world seeds, comma-separated (default 1000,1001)"),
+                 spacing: Optional[float] = typer.Option(None, help="minimum distance between places, m (default 25)"),
+                 shifts: Optional[str] = typer.Option(None, help="query shifts, m (default 0,2,4,6,8,10)"),
+                 turns: Optional[str] = typer.Option(None, help="query turns, deg (default 0,45,90,135,180)"),
+                 max_places: Optional[int] = typer.Option(None, "--max-places", help="places per world (default all)"),
+                 methods: Optional[str] = typer.Option(None, help="comma-separated method names (default all)"),
+                 quick: bool = typer.Option(False, "--quick", help="1 world, 6 places, shifts 0,4, turns 0,180, "
+                                                                  "scan-context and fast-histogram"),
+                 resume: bool = typer.Option(True, help="reuse compatible rows already in --output"),
+                 progress: bool = typer.Option(True, help="show a progress bar")) -> None:
+    """Place-recognition recall@1/@10/@1% per (shift, turn) cell on unseen synthetic worlds, as the paper."""
+    import time
+
+    from slam.bench_places import make_setup, resolve_methods, run_bench
+
+    setup = make_setup(quick, seeds=_csv_list(seeds, int), spacing_m=spacing, shifts_m=_csv_list(shifts),
+                       turns_deg=_csv_list(turns), max_places=max_places)
+    names = resolve_methods(quick, _csv_list(methods, str))
+    output = output or Path("results/bench_places") / time.strftime("%Y%m%d_%H%M%S")
+    result = run_bench(setup, names, output, resume=resume, progress=progress)
+    for name, why in result.skipped.items():
+        typer.secho(f"warning: {name} skipped ({why})", err=True, fg=typer.colors.YELLOW)
+    _print_bench_table(result.summary["methods"])
+    typer.echo(f"results: {result.folder}")
+
+
+def _print_bench_table(methods: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="place recognition: recall averaged over shifts 0-8 m x turns 0-135 deg; "
+                        "R@1 all: every cell; ms: describe() wall time per map")
+    for col in ("method", "R@1", "R@10", "R@1%", "R@1 all", "ms", "ms p95", "cpu ms", "places", "queries"):
+        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
+    for name, m in methods.items():
+        paper = m["paper_cells"] or dict.fromkeys(("recall@1", "recall@10", "recall@1%"), float("nan"))
+        table.add_row(name, *(f"{paper[k]:.3f}" for k in ("recall@1", "recall@10", "recall@1%")),
+                      f"{m['all_cells']['recall@1']:.3f}", f"{m['ms_mean']:.1f}", f"{m['ms_p95']:.1f}",
+                      f"{m['cpu_ms_mean']:.1f}",
+                      str(m["places"]), str(m["queries"]))
+    wide = None if Console().is_terminal else 130  # logs and pipes get the whole table
+    Console(width=wide).print(table)
+
+
+def _int_ranges(text: str) -> list[int]:
+    """'100-103,900' -> [100, 101, 102, 103, 900]."""
+    out = []
+    try:
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            lo, _, hi = part.partition("-")
+            out.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise typer.BadParameter(f"expected seeds like 100-107,900, got {text!r}") from None
+    return out
+
+
+@app.command()
+@user_errors
+def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="checkpoints, best.pt, history; "
+                                   "an existing folder resumes"),
+          weights_out: Optional[Path] = typer.Option(None, "--weights-out", help="copy the best weights here "
+                                                     "(loopclosure/weights/pse_match.pt ships with the package)"),
+          config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of TrainConfig fields"),
+          worlds: str = typer.Option("100-107", help="training world seeds (never >= 1000: the benchmark's)"),
+          val_world: Optional[int] = typer.Option(900, "--val-world", help="validation world seed (recall each epoch)"),
+          sequence: list[Path] = typer.Option([], "--sequence", help="KITTI-layout sequence folder with ground "
+                                              "truth (and labels/), used as well as / instead of worlds"),
+          segmenters: str = typer.Option("labels", help="attribute sources of the training grids, comma-separated"),
+          cache: Path = typer.Option(Path("runs/place_cache"), help="where ray-cast place worlds are kept"),
+          refine: bool = typer.Option(False, "--refine", help="fine-tune --init (default: the shipped weights) "
+                                      "on two worlds/sequences only, at a quarter of the learning rate"),
+          init: Optional[Path] = typer.Option(None, "--init", help="start from these weights"),
+          tiny: bool = typer.Option(False, "--tiny", help="tiny worlds and network, a few steps (seconds; for tests)"),
+          resume: bool = typer.Option(True, help="continue from OUT/checkpoint.pt when present"),
+          progress: bool = typer.Option(True, help="show progress bars")) -> None:
+    """Train the PSE-Match network on synthetic worlds (and/or sequences); prints validation recall per epoch."""
+    import yaml
+    from tqdm import tqdm
+
+    from loopclosure.training.train import Trainer, TrainConfig
+    from slam.errors import ConfigError
+    from slam.training import TINY_RECIPE, WorldRecipe, place_set, sequence_place_set, world_cache
+
+    try:
+        fields = yaml.safe_load(config.read_text()) or {} if config else {}
+        cfg = TrainConfig(**fields)
+    except (OSError, yaml.YAMLError, ValueError) as e:
+        raise ConfigError(f"{config}: {e}") from None
+    seeds = _int_ranges(worlds)
+    if any(s >= 1000 for s in seeds) or (val_world is not None and val_world >= 1000):
+        raise ConfigError("seeds >= 1000 belong to the place-recognition benchmark; train on others")
+    recipe = WorldRecipe()
+    if tiny:
+        recipe = TINY_RECIPE
+        cfg = cfg.model_copy(update={"epochs": 2, "steps_per_epoch": 3, "batch": 4, "negatives": 1, "network": {
+            "grid": 24, "channels": (4, 4), "resolutions": (24, 12), "bandwidths": (12, 6), "clusters": 4,
+            "dim": 32, **cfg.network}})
+        seeds = seeds[:2]
+    if refine:
+        init = init or Path("default")
+        cfg = cfg.model_copy(update={"lr": cfg.lr / 4})
+    if init is not None:
+        from loopclosure.descriptors.pse_match import weights_path
+        from loopclosure.model import load_model
+
+        init = weights_path(init)
+        net = load_model(init)[0].cfg
+    else:
+        from loopclosure.model import ModelConfig
+
+        net = ModelConfig(**cfg.network)
+    bars: dict[str, tqdm] = {}
+
+    def report(what: str, done: int, total: int) -> None:
+        if not progress:
+            return
+        bar = bars.get(what) or bars.setdefault(what, tqdm(total=total, desc=what, leave=False))
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    sets = []
+    for name in (s.strip() for s in segmenters.split(",") if s.strip()):
+        sets += [place_set(world_cache(cache, s, recipe, report), name, net.grid, net.max_range, net.zoom, report)
+                 for s in seeds]
+        sets += [sequence_place_set(p, name, net.grid, net.max_range, net.zoom, progress=report) for p in sequence]
+    if refine:
+        sets = sets[:2]
+    if not sets:
+        raise ConfigError("nothing to train on: give --worlds or --sequence")
+    val = None
+    if val_world is not None:
+        val = place_set(world_cache(cache, val_world, recipe, report), segmenters.split(",")[0].strip(),
+                        net.grid, net.max_range, net.zoom, report)
+    typer.echo(f"training on {len(sets)} place sets ({sum(len(s) for s in sets)} maps), "
+               f"validating on {'world %d' % val_world if val is not None else 'nothing'}")
+    trainer = Trainer(cfg, sets, val, out, init_weights=init, progress=progress)
+    meta = {"command": "pse-slam train " + " ".join(f"{k}={v}" for k, v in dict(
+        worlds=worlds, val_world=val_world, segmenters=segmenters, refine=refine, tiny=tiny).items()),
+            "recipe": recipe.__dict__}
+    history = trainer.run(resume=resume, weights_out=weights_out, meta=meta)
+    if history:
+        typer.echo(f"best validation: {trainer.best:.3f}; weights: {out / 'best.pt'}"
+                   + (f" -> {weights_out}" if weights_out else ""))

@@ -57,13 +57,40 @@ class ScanContextConfig(Section):
     lidar_height: float = 1.73
 
 
+class M2dpConfig(Section):
+    num_azimuths: int = Field(4, ge=1, description="projection plane azimuths (p)")
+    num_elevations: int = Field(16, ge=1, description="projection plane elevations (q)")
+    num_rings: int = Field(8, ge=1, description="polar grid rings per plane (l)")
+    num_sectors: int = Field(16, ge=1, description="polar grid sectors per plane (t)")
+    min_points: int = Field(100, ge=3, description="maps with fewer points get an empty description")
+
+
+class FastHistogramConfig(Section):
+    num_bins: int = Field(80, ge=1, description="range histogram bins")
+    max_range: float = Field(60.0, gt=0, description="histogram upper edge (m); farther points are dropped")
+    min_points: int = Field(100, ge=1, description="maps with fewer points in range get an empty description")
+
+
+class PseMatchConfig(Section):
+    weights: str = Field("default", description="weights file, or 'default' for the ones shipped in the package")
+    segmenter: Literal["auto", "labels", "geometric", "learned"] = Field(
+        "auto", description="point attributes: auto = dataset labels when present, else geometric")
+    threads: int | None = Field(1, ge=1, description="torch CPU threads for inference")
+    min_points: int = Field(100, ge=1, description="maps with fewer static points get an empty description")
+
+
 class LoopClosureConfig(Section):
     enabled: bool = True
     descriptor: str = "scan-context"
     scan_context: ScanContextConfig = ScanContextConfig()
+    m2dp: M2dpConfig = M2dpConfig()
+    fast_histogram: FastHistogramConfig = FastHistogramConfig()
+    pse_match: PseMatchConfig = PseMatchConfig()
     num_candidates: int = Field(10, ge=1, description="nearest keys re-ranked by the full distance")
     max_verifications: int = Field(2, ge=1, description="best candidates per query sent to ICP")
-    max_descriptor_distance: float = Field(0.5, gt=0, description="candidates farther are not verified")
+    max_descriptor_distance: float | None = Field(
+        None, gt=0, description="candidates farther are not verified; default: the descriptor's own "
+                                "(scan-context 0.5, pse-match 0.8)")
     exclusion_seconds: float = Field(30.0, ge=0, description="only entries older than this are searched")
     exclusion_keyframes: int = Field(50, ge=0, description="... and not within this many recent keyframes")
 

@@ -53,6 +53,8 @@ class LoopCloser:
     def __init__(self, loop: LoopClosureConfig, verification: VerificationConfig, timer: StageTimer):
         self.config = loop
         self.descriptor = get_descriptor(loop.descriptor, **descriptor_params(loop))
+        self.max_distance = (loop.max_descriptor_distance if loop.max_descriptor_distance is not None
+                             else getattr(self.descriptor, "default_max_distance", np.inf))
         self.index = DescriptorIndex(self.descriptor, num_candidates=loop.num_candidates,
                                      exclusion_keyframes=loop.exclusion_keyframes,
                                      exclusion_seconds=loop.exclusion_seconds)
@@ -75,7 +77,7 @@ class LoopCloser:
         self.keyframes.append(kf)
         records = []
         for cand in candidates[: self.config.max_verifications]:
-            if cand.distance > self.config.max_descriptor_distance:
+            if cand.distance > self.max_distance:
                 break
             records.append(self._verify(kf, cand, graph_pose))
         return records

@@ -34,6 +34,7 @@ class ScanContext:
     """
 
     name = "scan-context"
+    default_max_distance = 0.5  # column-shift cosine distance (0..1); measured on the synthetic worlds
 
     def __init__(
         self,

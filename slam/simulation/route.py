@@ -48,7 +48,11 @@ class Route:
 
     def pose_at(self, times: np.ndarray) -> np.ndarray:
         """(K,4,4) sensor poses in the world at sequence times (K,) seconds (clamped to the route)."""
-        s = np.interp(np.asarray(times, dtype=float) + self.t0, self.t, self.s)
+        return self.pose_at_arc(np.interp(np.asarray(times, dtype=float) + self.t0, self.t, self.s))
+
+    def pose_at_arc(self, s: np.ndarray) -> np.ndarray:
+        """(K,4,4) sensor poses in the world at arc lengths (K,) metres along the route (clamped)."""
+        s = np.clip(np.asarray(s, dtype=float), self.s[0], self.s[-1])
         x, y = np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])
         yaw = np.interp(s, self.s, self.yaw)
         gx, gy = self.terrain.gradient(x, y)
