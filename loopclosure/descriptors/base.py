@@ -7,10 +7,11 @@ and may estimate the relative yaw.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from loopclosure.registry import Registry
 from loopclosure.types import LocalMap
 
 
@@ -39,27 +40,14 @@ class Descriptor(Protocol):
         ...
 
 
-_REGISTRY: dict[str, Callable[..., Descriptor]] = {}
-
-
-def register(name: str) -> Callable:
-    """Class decorator adding a descriptor factory under `name`."""
-
-    def wrap(cls):
-        _REGISTRY[name] = cls
-        return cls
-
-    return wrap
+_REGISTRY: Registry[Descriptor] = Registry("descriptor")
+register = _REGISTRY.register
 
 
 def available() -> list[str]:
-    return sorted(_REGISTRY)
+    return _REGISTRY.names()
 
 
 def get_descriptor(name: str, **params) -> Descriptor:
     """Build the descriptor registered as `name` with its config parameters; raises on unknown names."""
-    from slam.errors import ConfigError
-
-    if name not in _REGISTRY:
-        raise ConfigError(f"unknown descriptor {name!r}; available: {', '.join(available())}")
-    return _REGISTRY[name](**params)
+    return _REGISTRY.build(name, **params)

@@ -1,9 +1,11 @@
 """The segmenter protocol and its registry."""
 from __future__ import annotations
 
-from typing import Callable, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from loopclosure.registry import Registry
 
 
 @runtime_checkable
@@ -20,32 +22,19 @@ class Segmenter(Protocol):
     def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray: ...
 
 
-_REGISTRY: dict[str, Callable[..., Segmenter]] = {}
-
-
-def register_segmenter(name: str) -> Callable:
-    """Class decorator adding a segmenter factory under `name`."""
-
-    def wrap(cls):
-        _REGISTRY[name] = cls
-        return cls
-
-    return wrap
+_REGISTRY: Registry[Segmenter] = Registry("segmenter")
+register_segmenter = _REGISTRY.register
 
 
 def available_segmenters() -> list[str]:
     _load_builtin()
-    return sorted(_REGISTRY)
+    return _REGISTRY.names()
 
 
 def get_segmenter(name: str, **params) -> Segmenter:
     """Build the segmenter registered as `name`; raises ConfigError on unknown names."""
     _load_builtin()
-    if name not in _REGISTRY:
-        from slam.errors import ConfigError
-
-        raise ConfigError(f"unknown segmenter {name!r}; available: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](**params)
+    return _REGISTRY.build(name, **params)
 
 
 def _load_builtin() -> None:

@@ -1,0 +1,160 @@
+"""The "geometric" segmenter: attributes of an unlabelled scan or local map from its shape alone.
+
+1. Ground: points less than `ground_band` m above the local ground (`GroundModel`: Patchwork++ on
+   a subsample, then a ground height per 1 m column).
+2. The others go into `cell` x `cell` xy columns, each marked with the height bands above the
+   ground that it holds. Connected columns holding points below 1.8 m are candidate objects;
+   car-sized ones (see `_car_cells`) are DYNAMIC up to 1.8 m, so a crown over a parked car keeps
+   its own class.
+3. Connected columns of what is left: long components that mostly reach down to the lowest band
+   and up to the top of the view (a HDL-64E sees nothing above +2 degrees, so a 20 m facade 10 m
+   away shows only its lowest 2 m) are STRUCTURE; the rest (poles, trunks, crowns, fences, hedges,
+   signs) is OBJECT.
+Points more than 1 m below the ground are UNKNOWN. All of it is vectorised numpy/scipy; a
+100k-point local map takes about 12 ms on one core (benchmarks/segmentation_iou.py). The default
+thresholds were tuned on synthetic sequence 2000 (scans and 5-scan maps).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from loopclosure.semantics.attributes import DYNAMIC, GROUND, OBJECT, STRUCTURE, UNKNOWN
+from loopclosure.semantics.base import register_segmenter
+from loopclosure.semantics.grid import Grid
+from loopclosure.semantics.ground import GroundModel
+
+_BANDS = (1.0, 1.8, 2.6, 4.0)  # upper edges (m above ground) of the height bands above the ground band
+_LOW, _ABOVE_CAR, _TALL = 2, 2, 3  # bands < _LOW: car body; band _ABOVE_CAR: over a car roof; >= _TALL: tall
+_GROUND_BLOCK = 2  # ground columns are 2 x 2 object columns
+
+
+@register_segmenter("geometric")
+class GeometricSegmenter:
+    """sensor_height (m) and fov_up_deg (the highest beam's elevation) give the highest point that the
+    sensor can see over each column; radius (m) bounds the grid; ground_points: how many points
+    Patchwork++ sees at most; other lengths are metres."""
+
+    name = "geometric"
+
+    def __init__(self, sensor_height: float = 1.73, fov_up_deg: float = 2.0, radius: float = 80.0,
+                 cell: float = 0.5, ground_band: float = 0.2, car_length: tuple[float, float] = (2.0, 6.5),
+                 car_max_width: float = 3.5, structure_height: float = 4.0, structure_length: float = 4.0,
+                 ceiling_margin: float = 0.35, wall_reach: float = 0.2, wall_high: float = 0.3,
+                 ground_points: int = 15_000):
+        self.ground = GroundModel(sensor_height=sensor_height, max_points=ground_points)
+        self.radius, self.cell, self.ground_band = radius, cell, ground_band
+        self.car_length, self.car_max_width = car_length, car_max_width
+        self.structure_height, self.structure_length = structure_height, structure_length
+        self.wall_reach, self.wall_high = wall_reach, wall_high
+        # the margin covers the 0.3 m voxels of a local map, which keep one point per voxel, not the top
+        self._tan_up, self.ceiling_margin = np.tan(np.radians(fov_up_deg)), ceiling_margin
+        self._ceilings: dict[int, np.ndarray] = {}
+
+    def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        out = np.full(len(points), GROUND, dtype=np.uint8)
+        if len(points) == 0:
+            return out
+        grid = Grid.covering(points, self.cell, self.radius, step=4 * self.cell * _GROUND_BLOCK)
+        ij = grid.ij(points)
+        h = self.ground.height(points, ij // _GROUND_BLOCK, grid.coarser(_GROUND_BLOCK))
+        out[h < -1.0] = UNKNOWN
+        above = np.flatnonzero(h >= self.ground_band)
+        if len(above):
+            out[above] = self._classify_above(points[above, 2], h[above], grid.flat(ij[above]), grid)
+        return out
+
+    def _ceiling(self, grid: Grid) -> np.ndarray:
+        """(C,) sensor-frame z of the highest beam over each column, less the margin."""
+        if grid.size not in self._ceilings:
+            x, y = grid.centres(np.arange(grid.size**2))
+            self._ceilings[grid.size] = (np.hypot(x, y) * self._tan_up - self.ceiling_margin).astype(np.float32)
+        return self._ceilings[grid.size]
+
+    def _classify_above(self, z: np.ndarray, h: np.ndarray, cells: np.ndarray, grid: Grid) -> np.ndarray:
+        """Attributes (K,) of points at sensor-frame z (K,), h (K,) m above the ground, in columns cells (K,)."""
+        band = np.searchsorted(np.asarray(_BANDS, dtype=h.dtype), h).astype(np.uint8)
+        bits = np.zeros(grid.size**2, dtype=np.uint8)  # bit b set: the column has points in band b
+        for b in range(len(_BANDS) + 1):
+            bits[cells[band == b]] |= np.uint8(1 << b)  # duplicates write the same value
+        # a column is high when it reaches structure_height or (nearly) the top of the view there
+        top_h, top_z = np.zeros(len(bits), np.float32), np.full(len(bits), -np.inf, np.float32)
+        np.maximum.at(top_h, cells, h)
+        np.maximum.at(top_z, cells, z)
+        high = (top_h >= self.structure_height) | (top_z >= self._ceiling(grid))
+        low = band < _LOW
+        is_car = self._car_cells(bits, cells[low], h[low], grid)
+        is_car &= (bits & (1 << _ABOVE_CAR)) == 0  # a pole or trunk beside a car stays static
+        car_point = low & is_car[cells]
+        bits[is_car] &= np.uint8(0xFF ^ ((1 << _LOW) - 1))  # keeps what stands above a car (a crown)
+        out = self._static_cells(bits, high, grid)[cells]
+        out[car_point] = DYNAMIC
+        return out
+
+    def _car_cells(self, bits: np.ndarray, cells: np.ndarray, h: np.ndarray, grid: Grid) -> np.ndarray:
+        """(C,) bool: columns of car-like components of the low occupancy (points h (L,) < 1.8 m in
+        columns cells (L,)): an oriented footprint of car size at least two columns wide, little
+        above the roof line or tall, and a car body's mean height (a low crown is higher)."""
+        comp = _Components(bits & ((1 << _LOW) - 1), grid)
+        if comp.n == 0:
+            return np.zeros(len(bits), bool)
+        length, width = comp.extents()
+        above = comp.fraction(bits & (1 << _ABOVE_CAR))
+        tall = comp.fraction(bits >> _TALL)
+        pid = comp.lab[cells] - 1
+        mean_h = np.bincount(pid, weights=h, minlength=comp.n) / np.maximum(np.bincount(pid, minlength=comp.n), 1)
+        lo, hi = self.car_length
+        car = ((length >= lo) & (length <= hi) & (width >= 2 * grid.cell) & (width <= self.car_max_width)
+               & (above < 0.15) & (tall < 0.5) & (mean_h >= 0.5) & (mean_h <= 1.25))
+        return comp.per_cell(car)
+
+    def _static_cells(self, bits: np.ndarray, high: np.ndarray, grid: Grid) -> np.ndarray:
+        """(C,) uint8 STRUCTURE or OBJECT per column from the components of what is left."""
+        comp = _Components(bits, grid)
+        out = np.full(len(bits), OBJECT, dtype=np.uint8)
+        if comp.n == 0:
+            return out
+        length, _ = comp.extents()
+        wall = ((length >= self.structure_length) & (comp.fraction(bits & 1) >= self.wall_reach)
+                & (comp.fraction(high) >= self.wall_high))
+        out[comp.per_cell(wall)] = STRUCTURE
+        return out
+
+
+class _Components:
+    """8-connected components of the non-zero columns of occupancy (C,) over a Grid, with statistics."""
+
+    def __init__(self, occupied: np.ndarray, grid: Grid):
+        from scipy import ndimage
+
+        lab, self.n = ndimage.label(occupied.reshape(grid.size, grid.size) > 0, structure=np.ones((3, 3), bool))
+        self.lab = lab.ravel()
+        self.cells = np.flatnonzero(self.lab)
+        self.id = self.lab[self.cells] - 1
+        self.size = np.bincount(self.id, minlength=self.n)
+        self.grid = grid
+
+    def fraction(self, flag: np.ndarray) -> np.ndarray:
+        """(n,) share of each component's columns where flag (C,) is non-zero."""
+        return np.bincount(self.id, weights=flag[self.cells] > 0, minlength=self.n) / self.size
+
+    def per_cell(self, flag: np.ndarray) -> np.ndarray:
+        """(C,) bool: columns whose component has flag (n,) set."""
+        return np.concatenate([[False], flag])[self.lab]
+
+    def extents(self) -> tuple[np.ndarray, np.ndarray]:
+        """(length, width) (n,) metres of each component along its principal axes (plus one cell)."""
+        from scipy import ndimage
+
+        x, y = self.grid.centres(self.cells)
+        dx, dy = x - self._mean(x)[self.id], y - self._mean(y)[self.id]
+        theta = 0.5 * np.arctan2(2 * self._mean(dx * dy), self._mean(dx * dx) - self._mean(dy * dy))
+        c, s = np.cos(theta)[self.id], np.sin(theta)[self.id]
+        a, b = dx * c + dy * s, dy * c - dx * s
+        lab, index = self.id + 1, np.arange(1, self.n + 1)
+        span_a = ndimage.maximum(a, lab, index) - ndimage.minimum(a, lab, index)
+        span_b = ndimage.maximum(b, lab, index) - ndimage.minimum(b, lab, index)
+        return np.asarray(span_a) + self.grid.cell, np.asarray(span_b) + self.grid.cell
+
+    def _mean(self, v: np.ndarray) -> np.ndarray:
+        return np.bincount(self.id, weights=v, minlength=self.n) / self.size
