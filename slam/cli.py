@@ -72,7 +72,7 @@ DATA_ARG = typer.Argument(..., help="Dataset root (KITTI root or sequence folder
 LOADER_OPT = typer.Option("kitti", "--dataloader", "-d", help="kitti | nclt | rosbag | folder")
 SEQ_OPT = typer.Option(None, "--sequence", "-s", help="KITTI sequence id, e.g. 00")
 TOPIC_OPT = typer.Option(None, "--topic", help="PointCloud2 topic of a bag (default: the only one)")
-DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor (default from config: scan-context)")
+DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor: pse-match (default), scan-context, m2dp, fast-histogram")
 
 
 @app.command()
@@ -140,7 +140,7 @@ def demo(output: Optional[Path] = typer.Option(None, "--output", "-o", help="res
 @app.command()
 @user_errors
 def describe(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[str] = SEQ_OPT,
-             topic: Optional[str] = TOPIC_OPT, descriptor: str = typer.Option("scan-context", "--descriptor"),
+             topic: Optional[str] = TOPIC_OPT, descriptor: str = typer.Option("pse-match", "--descriptor"),
              output: Path = typer.Option(..., "--output", "-o", help="output .npy, one row per scan"),
              config: Optional[Path] = typer.Option(None, "--config", "-c")) -> None:
     """Compute one global descriptor per scan (rows comparable by Euclidean distance)."""

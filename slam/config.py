@@ -81,7 +81,7 @@ class PseMatchConfig(Section):
 
 class LoopClosureConfig(Section):
     enabled: bool = True
-    descriptor: str = "scan-context"
+    descriptor: str = "pse-match"
     scan_context: ScanContextConfig = ScanContextConfig()
     m2dp: M2dpConfig = M2dpConfig()
     fast_histogram: FastHistogramConfig = FastHistogramConfig()

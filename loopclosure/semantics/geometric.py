@@ -32,7 +32,8 @@ _GROUND_BLOCK = 2  # ground columns are 2 x 2 object columns
 class GeometricSegmenter:
     """sensor_height (m) and fov_up_deg (the highest beam's elevation) give the highest point that the
     sensor can see over each column; radius (m) bounds the grid; ground_points: how many points
-    Patchwork++ sees at most; other lengths are metres."""
+    Patchwork++ sees at most; align_step_deg: resolution of the dominant-direction search (0: off,
+    the grid stays on the sensor's axes); other lengths are metres."""
 
     name = "geometric"
 
@@ -40,9 +41,10 @@ class GeometricSegmenter:
                  cell: float = 0.5, ground_band: float = 0.2, car_length: tuple[float, float] = (2.0, 6.5),
                  car_max_width: float = 3.5, structure_height: float = 4.0, structure_length: float = 4.0,
                  ceiling_margin: float = 0.35, wall_reach: float = 0.2, wall_high: float = 0.3,
-                 ground_points: int = 15_000):
+                 ground_points: int = 15_000, align_step_deg: float = 5.0):
         self.ground = GroundModel(sensor_height=sensor_height, max_points=ground_points)
         self.radius, self.cell, self.ground_band = radius, cell, ground_band
+        self.align_step_deg = align_step_deg
         self.car_length, self.car_max_width = car_length, car_max_width
         self.structure_height, self.structure_length = structure_height, structure_length
         self.wall_reach, self.wall_high = wall_reach, wall_high
@@ -55,6 +57,7 @@ class GeometricSegmenter:
         out = np.full(len(points), GROUND, dtype=np.uint8)
         if len(points) == 0:
             return out
+        points = self._align(points)
         grid = Grid.covering(points, self.cell, self.radius, step=4 * self.cell * _GROUND_BLOCK)
         ij = grid.ij(points)
         h = self.ground.height(points, ij // _GROUND_BLOCK, grid.coarser(_GROUND_BLOCK))
@@ -63,6 +66,33 @@ class GeometricSegmenter:
         if len(above):
             out[above] = self._classify_above(points[above, 2], h[above], grid.flat(ij[above]), grid)
         return out
+
+    def _align(self, points: np.ndarray) -> np.ndarray:
+        """The points turned about z so that the dominant wall direction runs along a grid axis.
+
+        Columns are square cells, so the components (and their errors) of a street depend on how it
+        lies on the grid; turning every cloud to its dominant direction (the candidate yaw whose
+        occupancy has the fewest cells: aligned walls fill fewest) makes the segmentation of a
+        place the same whatever the heading of the sensor."""
+        if self.align_step_deg <= 0:
+            return points
+        sample = points[points[:, 2] > -self.ground.sensor_height + 1.0]  # clear of the ground
+        if len(sample) < 50:
+            return points
+        sample = sample[:: max(1, len(sample) // 3000), :2].astype(np.float64)
+        angles = np.radians(np.arange(0.0, 90.0, self.align_step_deg))
+        c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]  # all candidates at once: (A, K)
+        i = np.floor((sample[:, 0] * c + sample[:, 1] * s) / self.cell).astype(np.int64)
+        j = np.floor((sample[:, 1] * c - sample[:, 0] * s) / self.cell).astype(np.int64)
+        keys = np.sort(i * (4 * int(self.radius / self.cell) + 8) + j, axis=1)
+        counts = 1 + np.count_nonzero(np.diff(keys, axis=1), axis=1)  # occupied cells per candidate
+        a = angles[int(np.argmin(counts))]
+        if a == 0.0:
+            return points
+        c, s = np.cos(a), np.sin(a)
+        turned = points.copy()
+        turned[:, 0], turned[:, 1] = points[:, 0] * c + points[:, 1] * s, points[:, 1] * c - points[:, 0] * s
+        return turned
 
     def _ceiling(self, grid: Grid) -> np.ndarray:
         """(C,) sensor-frame z of the highest beam over each column, less the margin."""
