@@ -26,7 +26,8 @@ from loopclosure.types import LocalMap
 
 logger = logging.getLogger(__name__)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "pse_match.pt"
-TRAIN_COMMAND = "pse-slam train --out runs/pse_match --weights-out loopclosure/weights/pse_match.pt"
+TRAIN_COMMAND = ("pse-slam train --config configs/train/pse_match.yaml, then configs/train/pse_match_refine.yaml "
+                 "(the two stages in README.md, PSE-Match section)")
 
 
 def weights_path(weights: str | Path) -> Path:
@@ -80,11 +81,6 @@ class PSEMatch:
         if name == "auto":
             name = "labels" if local_map.labels is not None else "geometric"
         return self._segmenter(name).segment(local_map.points, local_map.labels)
-
-    def grids(self, local_map: LocalMap) -> np.ndarray:
-        """(3, 2, n, n) float32 semantic spherical grids of a local map."""
-        return spherical_projection(local_map.points, self.attributes(local_map), n=self.cfg.grid,
-                                    max_range=self.cfg.max_range, zoom=self.cfg.zoom)
 
     def describe_grids(self, grids: np.ndarray) -> np.ndarray:
         """(B, dim) float32 descriptors of (B, 3, 2, n, n) grids."""
