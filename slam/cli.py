@@ -47,10 +47,12 @@ def user_errors(fn):
     return wrapper
 
 
-def _config(config: Optional[Path], descriptor: Optional[str]):
+def _config(config: Optional[Path], descriptor: Optional[str], local_map: Optional[str] = None):
     from slam.config import load_config
 
     overrides = {"loop_closure": {"descriptor": descriptor}} if descriptor else {}
+    if local_map:
+        overrides["local_map"] = {"kind": local_map}
     return load_config(config, **overrides)
 
 
@@ -73,6 +75,7 @@ LOADER_OPT = typer.Option("kitti", "--dataloader", "-d", help="kitti | nclt | ro
 SEQ_OPT = typer.Option(None, "--sequence", "-s", help="KITTI sequence id, e.g. 00")
 TOPIC_OPT = typer.Option(None, "--topic", help="PointCloud2 topic of a bag (default: the only one)")
 DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor: pse-match (default), scan-context, m2dp, fast-histogram")
+LOCAL_MAP_OPT = typer.Option(None, "--local-map", help="keyframe local map: dom | accumulate | scan (default: the config's)")
 
 
 @app.command()
@@ -80,14 +83,14 @@ DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor: pse-match (
 def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[str] = SEQ_OPT,
         topic: Optional[str] = TOPIC_OPT, config: Optional[Path] = typer.Option(None, "--config", "-c"),
         output: Optional[Path] = typer.Option(None, "--output", "-o", help="results folder (default results/<time>_<name>)"),
-        descriptor: Optional[str] = DESC_OPT,
+        descriptor: Optional[str] = DESC_OPT, local_map: Optional[str] = LOCAL_MAP_OPT,
         max_scans: Optional[int] = typer.Option(None, "--max-scans", help="stop after this many scans"),
         progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Run full SLAM with loop closure on a sequence and write the results folder."""
     from slam.datasets import get_dataset
     from slam.runner import run_sequence
 
-    cfg = _config(config, descriptor)
+    cfg = _config(config, descriptor, local_map)
     dataset = get_dataset(dataloader, data, sequence=sequence, topic=topic)
     _print_summary(run_sequence(dataset, cfg, output, progress=progress, max_scans=max_scans))
 
@@ -125,13 +128,14 @@ def _simulate_with_bar(run_simulation, output: Path, seed: int, scans: Optional[
 def demo(output: Optional[Path] = typer.Option(None, "--output", "-o", help="results folder"),
          data_dir: Path = typer.Option(Path("data/demo"), help="where the synthetic world is written (reused if present)"),
          seed: int = typer.Option(0), scans: Optional[int] = typer.Option(None),
-         descriptor: Optional[str] = DESC_OPT, config: Optional[Path] = typer.Option(None, "--config", "-c")) -> None:
+         descriptor: Optional[str] = DESC_OPT, local_map: Optional[str] = LOCAL_MAP_OPT,
+         config: Optional[Path] = typer.Option(None, "--config", "-c")) -> None:
     """Build the built-in synthetic world and run everything on it, offline."""
     from slam.datasets import get_dataset
     from slam.runner import run_sequence
     from slam.simulation import simulate as run_simulation
 
-    cfg = _config(config, descriptor)
+    cfg = _config(config, descriptor, local_map)
     _simulate_with_bar(run_simulation, data_dir, seed, scans)
     dataset = get_dataset("kitti", data_dir, sequence="00")
     _print_summary(run_sequence(dataset, cfg, output))

@@ -42,12 +42,36 @@ class KeyframeConfig(Section):
     angle_deg: float = Field(20.0, gt=0, description="... or after turning this much")
 
 
+class DomConfig(Section):
+    """The dynamic occupancy map (slam/dom.py has the model)."""
+
+    leaf_size: float = Field(0.3, gt=0, description="leaf edge (m)")
+    extent_m: float = Field(70.0, gt=0, description="leaves farther than this horizontally from the robot are dropped (m)")
+    height_min_m: float = Field(-6.0, lt=0, description="... or lower than this below the sensor (m)")
+    height_max_m: float = Field(13.0, gt=0, description="... or higher than this above it (m)")
+    log_odds_hit: float = Field(0.85, gt=0, description="log-odds added to a leaf holding a return (OctoMap: p 0.7)")
+    log_odds_miss: float = Field(-0.4, lt=0, description="log-odds added to a leaf a ray passed through (p 0.4)")
+    clamp_min: float = Field(-2.0, lt=0, description="log-odds clamp (OctoMap: p 0.12)")
+    clamp_max: float = Field(3.5, gt=0, description="log-odds clamp (OctoMap: p 0.97)")
+    occupancy_threshold: float = Field(0.6, gt=0.5, lt=1, description="exported leaves have a probability above this")
+    prune_log_odds: float = Field(0.05, ge=0, description="leaves whose |log-odds| decayed below this are dropped")
+    max_retain: float = Field(0.97, gt=0, le=1, description="motion update: log-odds factor at zero odometry uncertainty")
+    sigma_ref_m: float = Field(1.0, gt=0, description="... halved when the odometry uncertainty (KISS-ICP's "
+                               "adaptive threshold, m) reaches this: retain = max_retain / (1 + (sigma/sigma_ref)^2)")
+    free_margin_m: float = Field(0.5, ge=0, description="a leaf is free when nearer than its pixel's return by this ...")
+    free_margin_per_m: float = Field(0.01, ge=0, description="... plus this much per metre of range")
+    image_rows: int = Field(64, ge=1, description="free-space range image: elevation pixels over the scan's span")
+    image_cols: int = Field(512, ge=8, description="... and azimuth pixels over 360 degrees")
+    max_points: int | None = Field(30000, ge=1, description="rays used per scan: a strided subset (None: all)")
+
+
 class LocalMapConfig(Section):
-    kind: Literal["accumulate", "scan"] = "accumulate"
+    kind: Literal["dom", "accumulate", "scan"] = "accumulate"
     window_m: float = Field(20.0, ge=0, description="scans within +-window/2 of travel around the keyframe")
     max_scans: int = Field(60, ge=1, description="scan buffer; a keyframe's map is built when it is full at the latest")
     voxel_size: float = Field(0.3, gt=0, description="voxel downsampling of the local map (m)")
     max_range: float = Field(60.0, gt=0, description="crop radius around the keyframe (m)")
+    dom: DomConfig = DomConfig()
 
 
 class ScanContextConfig(Section):

@@ -1,20 +1,65 @@
-"""Keyframe local maps: plain accumulation of the scans around a keyframe, or its single scan.
+"""Keyframe local maps, three kinds behind one interface (`LocalMapBuilder`):
 
-The map of a keyframe is built once the robot has travelled half a window past it, from the scans
-within +-window/2 of travel around it, so it is centred on the keyframe: scale drift of the
-odometry then stretches it symmetrically instead of biasing where its origin lies, and a revisit
-from the opposite direction sees the same stretch of street.
+- `dom`: the dynamic occupancy map (slam/dom.py) updated by every scan; a keyframe's map is its
+  export: the occupied leaves around the keyframe, with majority-vote attributes.
+- `accumulate`: the scans within +-window/2 of travel around the keyframe, merged and voxelised.
+- `scan`: the keyframe's own scan.
+
+Every kind builds the map of a keyframe once the robot has travelled half a window past it, so
+it holds the street on both sides of the keyframe: scale drift of the odometry then stretches it
+symmetrically instead of biasing where its origin lies, and a revisit from the opposite
+direction sees the same stretch of street.
 """
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from loopclosure.semantics.attributes import attributes_from_labels, labels_from_attributes
 from loopclosure.types import LocalMap
 from slam import geometry
 from slam.config import LocalMapConfig
+from slam.dom import DynamicOccupancyMap
+
+
+class LocalMapBuilder(Protocol):
+    """Fed every scan in order; builds the local map of a keyframe once enough scans followed it.
+
+    travelled: odometry distance (m) from the start at the latest scan.
+    """
+
+    travelled: float
+
+    def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
+                 sigma: float = 0.0) -> None:
+        """One scan: (N,3) points in its sensor frame at its odometry pose, optional (N,) labels,
+        sigma: the odometry's uncertainty for the step (m; KISS-ICP's adaptive threshold)."""
+
+    def ready(self, centre: float) -> bool:
+        """Whether a keyframe at travel `centre` (m) can be built now."""
+
+    def build(self, T_world_keyframe: np.ndarray, centre: float) -> LocalMap:
+        """The keyframe's map in its sensor frame."""
+
+
+class _Travel:
+    """Odometry distance travelled, and the half-window rule shared by every builder."""
+
+    def __init__(self, window_m: float):
+        self.half_window = window_m / 2.0
+        self.travelled = 0.0
+        self._last: np.ndarray | None = None
+
+    def advance(self, T_world_scan: np.ndarray) -> None:
+        if self._last is not None:
+            self.travelled += float(np.linalg.norm(T_world_scan[:3, 3] - self._last))
+        self._last = T_world_scan[:3, 3].copy()
+
+    def ready(self, centre: float) -> bool:
+        return self.travelled - centre >= self.half_window
 
 
 @dataclass
@@ -25,7 +70,7 @@ class _Stored:
     travelled: float  # odometry distance (m) from the start at this scan
 
 
-class AccumulatedLocalMap:
+class AccumulatedLocalMap(_Travel):
     """Keeps recent downsampled scans; `build` merges those within `window_m`/2 of a keyframe.
 
     The map is expressed in the keyframe's sensor frame, voxel-downsampled and cropped to
@@ -33,23 +78,22 @@ class AccumulatedLocalMap:
     """
 
     def __init__(self, window_m: float, max_scans: int, voxel_size: float, max_range: float):
-        self.half_window = window_m / 2.0
+        super().__init__(window_m)
         self.voxel_size = voxel_size
         self.max_range = max_range
         self._scans: deque[_Stored] = deque(maxlen=max_scans)
-        self.travelled = 0.0
 
-    def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None) -> None:
+    def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
+                 sigma: float = 0.0) -> None:
         """Store one scan ((N,3) in its sensor frame, optional (N,) labels) at its odometry pose."""
-        if self._scans:
-            self.travelled += float(np.linalg.norm(T_world_scan[:3, 3] - self._scans[-1].T_world_scan[:3, 3]))
+        self.advance(T_world_scan)
         near = np.einsum("ij,ij->i", points, points) < self.max_range**2
         pts, lab, _ = geometry.voxel_downsample(points[near], self.voxel_size, None if labels is None else labels[near])
         self._scans.append(_Stored(T_world_scan.copy(), pts.astype(np.float32), lab, self.travelled))
 
     def ready(self, centre: float) -> bool:
         """Whether the scans after a keyframe at travel `centre` (m) cover its half window."""
-        return self.travelled - centre >= self.half_window or len(self._scans) == self._scans.maxlen
+        return super().ready(centre) or len(self._scans) == self._scans.maxlen
 
     def build(self, T_world_keyframe: np.ndarray, centre: float) -> LocalMap:
         """Merge the stored scans within half a window of travel `centre` into the keyframe frame."""
@@ -68,8 +112,33 @@ class AccumulatedLocalMap:
         return LocalMap(points.astype(np.float32), merged)
 
 
-def get_local_map(config: LocalMapConfig) -> AccumulatedLocalMap:
-    """`accumulate` merges a travel window around the keyframe; `scan` keeps only its own scan."""
+class DomLocalMap(_Travel):
+    """Every scan updates one dynamic occupancy map; a keyframe's map is its export around the
+    keyframe, max_range metres, taken half a window of travel later. Labels, when the data has
+    them, vote per leaf as attributes; the export carries the winner as a representative
+    SemanticKITTI id (`labels_from_attributes`), which maps back to the same attribute."""
+
+    def __init__(self, config: LocalMapConfig):
+        super().__init__(config.window_m)
+        self.max_range = config.max_range
+        self.map = DynamicOccupancyMap(**config.dom.model_dump())
+
+    def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
+                 sigma: float = 0.0) -> None:
+        self.advance(T_world_scan)
+        self.map.update(T_world_scan, points, None if labels is None else attributes_from_labels(labels), sigma)
+
+    def build(self, T_world_keyframe: np.ndarray, centre: float) -> LocalMap:
+        out = self.map.export(T_world_keyframe, self.max_range)
+        labels = None if out.attributes is None else labels_from_attributes(out.attributes)
+        return LocalMap(out.points.astype(np.float32), labels)
+
+
+def get_local_map(config: LocalMapConfig) -> LocalMapBuilder:
+    """`dom` exports the occupancy map, `accumulate` merges a travel window around the keyframe,
+    `scan` keeps only its own scan."""
+    if config.kind == "dom":
+        return DomLocalMap(config)
     if config.kind == "scan":
         return AccumulatedLocalMap(0.0, 1, config.voxel_size, config.max_range)
     return AccumulatedLocalMap(config.window_m, config.max_scans, config.voxel_size, config.max_range)

@@ -69,7 +69,7 @@ class SlamPipeline:
         with self.timer("odometry"):
             odom = self.odometry.register(frame.points, times)
         with self.timer("local_map"):
-            self.local_map.add_scan(odom.T_world_scan, odom.points, frame.labels)
+            self.local_map.add_scan(odom.T_world_scan, odom.points, frame.labels, odom.sigma)
         result = ScanResult(index, odom.T_world_scan)
         if self.selector.is_keyframe(odom.T_world_scan):
             self.selector.accept(odom.T_world_scan)

@@ -27,3 +27,13 @@ def attributes_from_labels(labels: np.ndarray) -> np.ndarray:
     known = cls < len(_LUT)
     out[known] = _LUT[cls[known]]
     return out
+
+
+# One SemanticKITTI id per attribute (road, building, other-object, car, unlabeled), for maps that
+# carry attributes where labels are expected: attributes_from_labels maps each back to its attribute.
+_REPRESENTATIVE = np.array([40, 50, 99, 10, 0], dtype=np.uint32)
+
+
+def labels_from_attributes(attributes: np.ndarray) -> np.ndarray:
+    """(N,) uint32 representative SemanticKITTI ids of attributes (N,) uint8."""
+    return _REPRESENTATIVE[np.asarray(attributes, dtype=np.intp)]
