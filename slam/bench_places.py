@@ -7,6 +7,12 @@ and noise: one local map per place at arc length s + d or s - d (sign drawn per 
 it would leave the route), sensor turned by a about its vertical axis. A query's true match is its
 own reference place; references are ranked by the method's own `distance()` within the same world.
 
+With `local_maps` set (`--local-maps dom,accumulate,scan`), every map comes from a drive pass instead
+(slam/simulation/drive.py): scans every metre from 10 m + half a window before the place to half a
+window after it, with moving cars on the road, registered by KISS-ICP; each local-map kind is fed
+the same scans, odometry poses and uncertainties, and builds the place's map at the centre scan as
+the SLAM run does. Rows are then named `method@kind`.
+
 Every local map is generated once and described by all methods. Rows are saved per
 (method, world, pass) under `rows/` with a fingerprint of everything that shaped them, so a rerun
 into the same folder resumes and refuses rows made with other settings.
@@ -32,6 +38,8 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 PROTOCOL_VERSION = 1
 PAPER_MAX_SHIFT_M, PAPER_MAX_TURN_DEG = 8.0, 135.0
+DRIVE_WARMUP_M, DRIVE_STEP_M = 10.0, 1.0
+LOCAL_MAP_KINDS = ("dom", "accumulate", "scan")
 
 
 @dataclass(frozen=True)
@@ -56,6 +64,11 @@ METHODS: dict[str, Method] = {
 QUICK_METHODS = ("scan-context", "fast-histogram")
 
 
+def method_entry(name: str) -> Method:
+    """The METHODS entry of a row name ("method" or "method@local-map-kind")."""
+    return METHODS[name.split("@")[0]]
+
+
 @dataclass(frozen=True)
 class BenchSetup:
     """Worlds and cells of one benchmark. sim: world parameters (None: the defaults)."""
@@ -67,26 +80,41 @@ class BenchSetup:
     max_places: int | None = None
     sim: SimParams | None = None
     azimuth_steps: int = 1024
+    local_maps: tuple[str, ...] = ()  # empty: the 5-scan maps of PlaceWorld.local_map
+    drive_cars: int = 6  # moving cars per drive pass
+    local_map_config: dict = field(default_factory=dict)  # LocalMapConfig overrides for every kind
+
+    def local_map_settings(self, kind: str):
+        from slam.config import LocalMapConfig
+
+        return LocalMapConfig(**{**self.local_map_config, "kind": kind})
 
     def world_key(self, seed: int) -> dict:
         """Everything that decides the places and local maps of one world."""
         sim = None if self.sim is None else self.sim.model_dump()
-        return {"protocol": PROTOCOL_VERSION, "seed": seed, "spacing_m": self.spacing_m,
-                "max_places": self.max_places, "sim": sim, "azimuth_steps": self.azimuth_steps}
+        key = {"protocol": PROTOCOL_VERSION, "seed": seed, "spacing_m": self.spacing_m,
+               "max_places": self.max_places, "sim": sim, "azimuth_steps": self.azimuth_steps}
+        if self.local_maps:
+            key["drive"] = {"cars": self.drive_cars, "warmup_m": DRIVE_WARMUP_M, "step_m": DRIVE_STEP_M,
+                            "local_map": self.local_map_settings("dom").model_dump()}
+        return key
 
 
 def make_setup(quick: bool = False, *, seeds=None, spacing_m=None, shifts_m=None, turns_deg=None,
-               max_places=None, **extra) -> BenchSetup:
+               max_places=None, local_maps=None, **extra) -> BenchSetup:
     """The default (or `quick`: 1 world, 6 places, shifts 0,4 m, turns 0,180 deg) setup; given values win."""
     base = BenchSetup()
     if quick:
         base = BenchSetup(seeds=base.seeds[:1], shifts_m=(0.0, 4.0), turns_deg=(0.0, 180.0), max_places=6)
     chosen = {"seeds": seeds, "spacing_m": spacing_m, "shifts_m": shifts_m, "turns_deg": turns_deg,
-              "max_places": max_places}
+              "max_places": max_places, "local_maps": local_maps}
     over = {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in chosen.items() if v is not None}
     setup = BenchSetup(**{**asdict(base), **over, **extra})
     if not setup.seeds or not setup.shifts_m or not setup.turns_deg:
         raise ConfigError("bench places: seeds, shifts and turns must not be empty")
+    bad = [k for k in setup.local_maps if k not in LOCAL_MAP_KINDS]
+    if bad:
+        raise ConfigError(f"bench places: unknown local map kind(s) {', '.join(bad)}; known: {', '.join(LOCAL_MAP_KINDS)}")
     if any(s < 1000 for s in setup.seeds):
         logger.warning("seeds < 1000 are training worlds; recall there is not held-out")
     return setup
@@ -166,13 +194,21 @@ class RowStore:
         self.root, self.setup, self._warned = root, setup, set()
         sim_code = _source_digest(sorted(Path(slam.simulation.__file__).parent.glob("*.py")))
         module = {n: _source_digest([inspect.getsourcefile(type(d))]) for n, d in descriptors.items()}
+        if setup.local_maps:  # the local maps' code shapes the rows too
+            import slam.dom
+            import slam.local_map
+
+            maps = _source_digest([slam.dom.__file__, slam.local_map.__file__])
+            module = {n: f"{m}+{maps}" for n, m in module.items()}
         self.code = {n: json.dumps({"simulation": sim_code, "descriptor": module[n]}) for n in descriptors}
 
     def path(self, method: str, seed: int, pass_: Pass) -> Path:
         return self.root / method / f"w{seed}_{pass_.name}.npz"
 
     def fingerprint(self, method: str, seed: int, pass_: Pass) -> str:
-        key = {**self.setup.world_key(seed), "method": asdict(METHODS[method]), "pass": asdict(pass_)}
+        key = {**self.setup.world_key(seed), "method": asdict(method_entry(method)), "pass": asdict(pass_)}
+        if "@" in method:
+            key["local_map"] = method.split("@")[1]
         return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def done(self, method: str, seed: int, pass_: Pass) -> bool:
@@ -257,10 +293,12 @@ def run_bench(setup: BenchSetup, methods: list[str], output: Path, *, resume: bo
     built, skipped = build_methods(methods)
     if not built:
         raise SlamError(f"bench places: no method could be built ({_reasons(skipped)})")
+    if setup.local_maps:  # one row set per (method, local map kind), sharing the descriptor object
+        built = {f"{n}@{k}": d for n, d in built.items() for k in setup.local_maps}
     store = RowStore(output / "rows", setup, built)
     todo = _pending(setup, built, store)  # before any work or write: an incompatible folder fails here
     config = {"worlds": [setup.world_key(s) for s in setup.seeds], "shifts_m": setup.shifts_m,
-              "turns_deg": setup.turns_deg, "methods": {n: asdict(METHODS[n]) for n in built}}
+              "turns_deg": setup.turns_deg, "methods": {n: asdict(method_entry(n)) for n in built}}
     (output / "config.json").write_text(json.dumps(config, indent=2, default=str))  # for people; rows self-check
     failed = _describe_all(setup, built, store, todo, progress)
     skipped.update(failed)
@@ -309,26 +347,37 @@ def _describe_all(setup: BenchSetup, built: dict, store: RowStore, todo: dict, p
     with tqdm(total=total, desc="bench places", unit="map", dynamic_ncols=True, disable=not progress) as bar:
         for seed, jobs in todo.items():
             for p, names in jobs:
-                _describe_pass(seed, *worlds[seed], p, {n: built[n] for n in names}, store, bar, failed)
+                _describe_pass(seed, *worlds[seed], p, {n: built[n] for n in names}, store, bar, failed, setup)
     return failed
 
 
 def _describe_pass(seed: int, world, places: np.ndarray, pass_: Pass, descriptors: dict, store: RowStore, bar,
-                   failed: dict[str, str]) -> None:
-    """One map per place of this pass, described by each method (timed), then saved per method."""
+                   failed: dict[str, str], setup: BenchSetup | None = None) -> None:
+    """One map per place of this pass (per local-map kind with the drive protocol), described by
+    each method (timed), then saved per method."""
     from loopclosure.types import LocalMap
 
     scene = world.scene(world.pass_cars(pass_.car_seed))
     rows = {n: ([], [], []) for n in descriptors}
     used_s = []
+    drive = setup is not None and bool(setup.local_maps)
     for i, s in enumerate(places):
         rng = np.random.default_rng([seed, 9, pass_.car_seed, i])  # fresh noise per (world, pass, place)
-        pm = world.local_map(scene, _query_arc(world, float(s), pass_.shift_m, rng), rng, pass_.turn_deg)
-        used_s.append(pm.s)
+        if drive:
+            extent = (DRIVE_WARMUP_M + setup.local_map_settings("dom").window_m / 2,
+                      setup.local_map_settings("dom").window_m / 2)
+            q = _query_arc(world, float(s), pass_.shift_m, rng, extent)
+            maps = drive_local_maps(world, scene, q, rng, pass_.turn_deg, setup)
+            used_s.append(q)
+        else:
+            pm = world.local_map(scene, _query_arc(world, float(s), pass_.shift_m, rng), rng, pass_.turn_deg)
+            maps = {None: pm.local_map}
+            used_s.append(pm.s)
         for name, desc in descriptors.items():
             if name in failed:
                 continue
-            lm = pm.local_map if METHODS[name].uses_labels else LocalMap(pm.local_map.points, None)
+            full = maps[name.split("@")[1] if drive else None]
+            lm = full if method_entry(name).uses_labels else LocalMap(full.points, None)
             t0, c0 = time.perf_counter(), time.process_time()
             try:
                 d = desc.describe(lm)
@@ -345,10 +394,39 @@ def _describe_pass(seed: int, world, places: np.ndarray, pass_: Pass, descriptor
             store.save(name, seed, pass_, descs, ms, cpu, used_s)
 
 
-def _query_arc(world, s: float, shift_m: float, rng: np.random.Generator) -> float:
-    """s + or - shift_m, the sign drawn; flipped when the local map's scan window would leave the route."""
+def drive_local_maps(world, scene, s: float, rng: np.random.Generator, turn_deg: float, setup: BenchSetup) -> dict:
+    """{kind: LocalMap} of the place at arc s: a drive pass (with traffic) registered by KISS-ICP,
+    every kind fed the same scans, odometry poses and uncertainties, built at the centre scan."""
+    from slam.config import load_config
+    from slam.local_map import get_local_map
+    from slam.odometry import KissOdometry
+    from slam.simulation.drive import centre_index, drive_pass
+
+    window = setup.local_map_settings("dom").window_m
+    scans = drive_pass(world, scene, s, rng, turn_deg, window_m=window, warmup_m=DRIVE_WARMUP_M,
+                       step_m=DRIVE_STEP_M, cars=setup.drive_cars)
+    cfg = load_config()
+    odometry = KissOdometry(cfg.data, cfg.odometry)
+    builders = {k: get_local_map(setup.local_map_settings(k)) for k in setup.local_maps}
+    centre, at, maps = centre_index(window, DRIVE_WARMUP_M, DRIVE_STEP_M), {}, {}
+    for k, scan in enumerate(scans):
+        odom = odometry.register(scan.points, None)
+        for name, b in builders.items():
+            b.add_scan(odom.T_world_scan, odom.points, scan.labels, odom.sigma)
+            if k == centre:
+                at[name] = (odom.T_world_scan.copy(), b.travelled)
+            if name in at and name not in maps and b.ready(at[name][1]):  # as the SLAM pipeline does
+                maps[name] = b.build(*at[name])
+    return {name: maps[name] if name in maps else b.build(*at[name]) for name, b in builders.items()}
+
+
+def _query_arc(world, s: float, shift_m: float, rng: np.random.Generator,
+               extent: tuple[float, float] | None = None) -> float:
+    """s + or - shift_m, the sign drawn; flipped when the local map's scans (extent: metres before
+    and after the place, default the PlaceWorld scan offsets) would leave the route."""
     sign = 1.0 if rng.random() < 0.5 else -1.0
-    lo, hi = -float(np.min(world.offsets)), world.length - float(np.max(world.offsets))
+    before, after = extent or (-float(np.min(world.offsets)), float(np.max(world.offsets)))
+    lo, hi = before, world.length - after
     options = [s + sign * shift_m, s - sign * shift_m]
     for ok_lo, ok_hi in ((lo, hi), (0.0, world.length)):
         for q in options:
@@ -389,7 +467,7 @@ def evaluate(setup: BenchSetup, built: dict, store: RowStore, progress: bool = F
                          **{k: c[k] / c["queries"] for k in top_k(1)}, "queries": c["queries"]})
         cells += rows
         ms, cpu_ms = np.concatenate(wall[name]), np.concatenate(cpu[name])
-        summary[name] = {**asdict(METHODS[name]), "paper_cells": _average(rows, paper=True),
+        summary[name] = {**asdict(method_entry(name)), "paper_cells": _average(rows, paper=True),
                          "all_cells": _average(rows, paper=False),
                          "ms_mean": float(ms.mean()), "ms_p95": float(np.percentile(ms, 95)),
                          "cpu_ms_mean": float(cpu_ms.mean()), "cpu_ms_p95": float(np.percentile(cpu_ms, 95)),
@@ -408,7 +486,11 @@ def _average(rows: list[dict], paper: bool) -> dict | None:
 
 def protocol_text(setup: BenchSetup) -> str:
     most = f"at most {setup.max_places}" if setup.max_places else "all"
-    return (f"place recognition on synthetic worlds {list(setup.seeds)} (never trained on), places >= "
+    maps = ("local maps: 5 scans at -8..8 m around the place" if not setup.local_maps else
+            f"local maps {list(setup.local_maps)} from a drive pass (scans every {DRIVE_STEP_M:g} m from "
+            f"{DRIVE_WARMUP_M:g} m + half a window before the place to half a window after, {setup.drive_cars} "
+            f"moving cars, KISS-ICP poses), built at the centre scan")
+    return (f"{maps}; place recognition on synthetic worlds {list(setup.seeds)} (never trained on), places >= "
             f"{setup.spacing_m:g} m apart ({most} per world); reference pass: turn 0, "
             f"cars of pass 0; query cells: shift {list(setup.shifts_m)} m along the route (sign drawn per place) "
             f"x turn {list(setup.turns_deg)} deg, own cars and noise per cell; database: the references of the "

@@ -99,15 +99,17 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
 @user_errors
 def simulate(output: Path = typer.Argument(..., help="folder to write the KITTI-layout world into"),
              seed: int = typer.Option(0, help="world seed (same seed, same bytes)"),
-             scans: Optional[int] = typer.Option(None, help="number of scans (default: the full route)")) -> None:
+             scans: Optional[int] = typer.Option(None, help="number of scans (default: the full route)"),
+             traffic: int = typer.Option(0, help="moving cars on the route (half oncoming, half ahead)")) -> None:
     """Write a synthetic town sequence (64-beam scans, labels, ground truth) in the KITTI layout."""
+    from slam.simulation import SimParams
     from slam.simulation import simulate as run_simulation
 
-    seq = _simulate_with_bar(run_simulation, output, seed, scans)
+    seq = _simulate_with_bar(run_simulation, output, seed, scans, SimParams(traffic_cars=traffic))
     typer.echo(f"wrote {seq}  (run it: pse-slam run {output} --sequence 00)")
 
 
-def _simulate_with_bar(run_simulation, output: Path, seed: int, scans: Optional[int]) -> Path:
+def _simulate_with_bar(run_simulation, output: Path, seed: int, scans: Optional[int], params=None) -> Path:
     from tqdm import tqdm
 
     bar = tqdm(desc="simulate", unit="scan", dynamic_ncols=True)
@@ -118,7 +120,7 @@ def _simulate_with_bar(run_simulation, output: Path, seed: int, scans: Optional[
         bar.refresh()
 
     try:
-        return run_simulation(Path(output), seed, num_scans=scans, progress=progress)
+        return run_simulation(Path(output), seed, num_scans=scans, params=params, progress=progress)
     finally:
         bar.close()
 
@@ -185,7 +187,7 @@ def dump_config_cmd(config: Optional[Path] = typer.Option(None, "--config", "-c"
 
 
 # --- pse-slam bench: benchmarks (logic in slam/bench_places.py) ---
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (place recognition).")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (place recognition, SLAM per local map).")
 app.add_typer(bench_app, name="bench")
 
 
@@ -194,7 +196,7 @@ def _csv_list(text: Optional[str], kind=float):
     if text is None:
         return None
     try:
-        return [kind(v) for v in text.split(",") if v.strip()]
+        return [kind(v.strip()) for v in text.split(",") if v.strip()]
     except ValueError:
         raise typer.BadParameter(f"expected comma-separated {kind.__name__} values, got {text!r}") from None
 
@@ -209,6 +211,9 @@ def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", h
                  turns: Optional[str] = typer.Option(None, help="query turns, deg (default 0,45,90,135,180)"),
                  max_places: Optional[int] = typer.Option(None, "--max-places", help="places per world (default all)"),
                  methods: Optional[str] = typer.Option(None, help="comma-separated method names (default all)"),
+                 local_maps: Optional[str] = typer.Option(
+                     None, "--local-maps", help="compare local-map kinds on drive passes with traffic, e.g. "
+                                                "dom,accumulate,scan (rows named method@kind)"),
                  quick: bool = typer.Option(False, "--quick", help="1 world, 6 places, shifts 0,4, turns 0,180, "
                                                                   "scan-context and fast-histogram"),
                  resume: bool = typer.Option(True, help="reuse compatible rows already in --output"),
@@ -219,7 +224,7 @@ def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", h
     from slam.bench_places import make_setup, resolve_methods, run_bench
 
     setup = make_setup(quick, seeds=_csv_list(seeds, int), spacing_m=spacing, shifts_m=_csv_list(shifts),
-                       turns_deg=_csv_list(turns), max_places=max_places)
+                       turns_deg=_csv_list(turns), max_places=max_places, local_maps=_csv_list(local_maps, str))
     names = resolve_methods(quick, _csv_list(methods, str))
     output = output or Path("results/bench_places") / time.strftime("%Y%m%d_%H%M%S")
     result = run_bench(setup, names, output, resume=resume, progress=progress)
@@ -227,6 +232,41 @@ def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", h
         typer.secho(f"warning: {name} skipped ({why})", err=True, fg=typer.colors.YELLOW)
     _print_bench_table(result.summary["methods"])
     typer.echo(f"results: {result.folder}")
+
+
+@bench_app.command("slam")
+@user_errors
+def bench_slam(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[str] = SEQ_OPT,
+               topic: Optional[str] = TOPIC_OPT, config: Optional[Path] = typer.Option(None, "--config", "-c"),
+               output: Optional[Path] = typer.Option(None, "--output", "-o", help="folder (default "
+                                                     "results/bench_slam/<time>); one results folder per kind"),
+               local_maps: str = typer.Option("dom,accumulate,scan", "--local-maps", help="kinds to compare"),
+               descriptor: Optional[str] = DESC_OPT,
+               max_scans: Optional[int] = typer.Option(None, "--max-scans", help="stop after this many scans"),
+               progress: bool = typer.Option(True, help="show progress bars")) -> None:
+    """Run SLAM on one sequence once per local-map kind and compare ATE and loops side by side."""
+    import time
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from slam.bench_local_maps import COLUMNS, compare_local_maps
+    from slam.datasets import get_dataset
+
+    kinds = _csv_list(local_maps, str)
+    cfg = _config(config, descriptor, kinds[0])  # validates the kind names through the config
+    for k in kinds[1:]:
+        _config(config, descriptor, k)
+    output = output or Path("results/bench_slam") / time.strftime("%Y%m%d_%H%M%S")
+    rows = compare_local_maps(lambda: get_dataset(dataloader, data, sequence=sequence, topic=topic), cfg, kinds,
+                              output, progress=progress, max_scans=max_scans)
+    table = Table(title=f"SLAM per local map: {data}")
+    for col in COLUMNS:
+        table.add_column(col, justify="left" if col == "local_map" else "right")
+    for r in rows:
+        table.add_row(*(f"{v:.3f}" if isinstance(v, float) else str(v) for v in (r[c] for c in COLUMNS)))
+    Console(width=None if Console().is_terminal else 150).print(table)
+    typer.echo(f"results: {output}")
 
 
 def _print_bench_table(methods: dict) -> None:

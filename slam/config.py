@@ -55,9 +55,9 @@ class DomConfig(Section):
     clamp_max: float = Field(3.5, gt=0, description="log-odds clamp (OctoMap: p 0.97)")
     occupancy_threshold: float = Field(0.6, gt=0.5, lt=1, description="exported leaves have a probability above this")
     prune_log_odds: float = Field(0.05, ge=0, description="leaves whose |log-odds| decayed below this are dropped")
-    max_retain: float = Field(0.97, gt=0, le=1, description="motion update: log-odds factor at zero odometry uncertainty")
-    sigma_ref_m: float = Field(1.0, gt=0, description="... halved when the odometry uncertainty (KISS-ICP's "
-                               "adaptive threshold, m) reaches this: retain = max_retain / (1 + (sigma/sigma_ref)^2)")
+    max_retain: float = Field(0.95, gt=0, le=1, description="motion update: log-odds factor at zero odometry uncertainty")
+    sigma_ref_m: float = Field(1.0, gt=0, description="... squared when the odometry uncertainty (KISS-ICP's adaptive "
+                               "threshold, m) reaches this: retain = max_retain ** (1 + (sigma/sigma_ref)^2)")
     free_margin_m: float = Field(0.5, ge=0, description="a leaf is free when nearer than its pixel's return by this ...")
     free_margin_per_m: float = Field(0.01, ge=0, description="... plus this much per metre of range")
     image_rows: int = Field(64, ge=1, description="free-space range image: elevation pixels over the scan's span")

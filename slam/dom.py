@@ -16,7 +16,7 @@ Model (all parameters in `DomConfig`):
   without an endpoint. Leaves that were never hit are not stored: their log-odds would be <= 0,
   below any occupancy threshold, so they cannot change the export.
 - Motion update, before each measurement update: every leaf's log-odds is multiplied by
-  retain = max_retain / (1 + (sigma / sigma_ref_m)^2), where sigma is the odometry's uncertainty
+  retain = max_retain ** (1 + (sigma / sigma_ref_m)^2), where sigma is the odometry's uncertainty
   for the step (KISS-ICP's adaptive correspondence threshold, metres: about three standard
   deviations of the deviation from its constant-velocity model). The scaling is applied lazily
   through one global factor, so it costs O(1) per scan.
@@ -45,9 +45,10 @@ _ARRAYS = {"_kx": np.int32, "_ky": np.int32, "_kz": np.int32, "_u": np.float64, 
 
 
 def retain_factor(sigma: float, max_retain: float, sigma_ref_m: float) -> float:
-    """The motion update's log-odds factor for odometry uncertainty `sigma` (m): max_retain at
-    sigma 0, halved at sigma_ref_m, falling toward 0 as sigma grows."""
-    return float(max_retain / (1.0 + (max(sigma, 0.0) / sigma_ref_m) ** 2))
+    """The motion update's log-odds factor for odometry uncertainty `sigma` (m):
+    max_retain ** (1 + (sigma / sigma_ref_m)^2). The forgetting rate -log(retain) grows with the
+    variance of the step: max_retain at sigma 0, max_retain^2 at sigma_ref_m, toward 0 beyond."""
+    return float(max_retain ** (1.0 + (max(sigma, 0.0) / sigma_ref_m) ** 2))
 
 
 @dataclass
@@ -121,7 +122,7 @@ class DynamicOccupancyMap:
     def __init__(self, leaf_size: float = 0.3, extent_m: float = 70.0, height_min_m: float = -6.0,
                  height_max_m: float = 13.0, log_odds_hit: float = 0.85, log_odds_miss: float = -0.4,
                  clamp_min: float = -2.0, clamp_max: float = 3.5, occupancy_threshold: float = 0.6,
-                 prune_log_odds: float = 0.05, max_retain: float = 0.97, sigma_ref_m: float = 1.0,
+                 prune_log_odds: float = 0.05, max_retain: float = 0.95, sigma_ref_m: float = 1.0,
                  free_margin_m: float = 0.5, free_margin_per_m: float = 0.01, image_rows: int = 64,
                  image_cols: int = 512, max_points: int | None = 30000, compact_fraction: float = 0.25):
         self.leaf = float(leaf_size)

@@ -90,3 +90,33 @@ def test_resume_reuses_rows_and_refuses_other_settings(tmp_path, monkeypatch):
     run_bench(make_setup(turns_deg=[90], spacing_m=30.0, **kw), ["scan-context"], out, resume=False, progress=False)
     assert len(calls) == 15 and ref_file.stat().st_mtime_ns != stamp
     assert REFERENCE.car_seed == 0 and Pass("d6_t90", 6, 90).car_seed != Pass("d6_t180", 6, 180).car_seed
+
+
+def test_local_map_kinds_side_by_side_on_drive_passes(tmp_path):
+    setup = make_setup(seeds=[1000], max_places=2, shifts_m=[2], turns_deg=[0], sim=TINY, azimuth_steps=256,
+                       local_maps=["dom", "accumulate", "scan"])
+    res = run_bench(setup, ["scan-context"], tmp_path / "bench", progress=False)
+    methods = res.summary["methods"]
+    assert set(methods) == {"scan-context@dom", "scan-context@accumulate", "scan-context@scan"}
+    assert all(m["queries"] == 2 and m["places"] == 2 for m in methods.values())
+    assert "drive pass" in res.summary["protocol"]
+    rows = list(csv.DictReader((tmp_path / "bench" / "recall.csv").open()))
+    assert {r["method"] for r in rows} == set(methods)
+    with pytest.raises(ConfigError, match="unknown local map"):
+        make_setup(local_maps=["octree"])
+
+
+def test_drive_pass_has_moving_cars_that_move():
+    from slam.simulation.drive import MOVING_CAR, centre_index, drive_pass
+
+    world = PlaceWorld(1000, TINY, azimuth_steps=256)
+    s = float(world.choose_places(25.0)[0]) + 20.0
+    scans = drive_pass(world, world.scene(world.pass_cars(0)), s, np.random.default_rng(0), cars=6)
+    assert len(scans) == 31 and centre_index() == 20
+    assert np.allclose(scans[20].T_world_sensor, world.pose(s))
+    moving = [sc.labels == MOVING_CAR for sc in scans]
+    assert sum(m.any() for m in moving) > 20  # the car ahead is seen nearly all along
+    # the cars move in the world: their points drift between the first and the last scans
+    first = scans[0].points[moving[0]] @ scans[0].T_world_sensor[:3, :3].T + scans[0].T_world_sensor[:3, 3]
+    last = scans[-1].points[moving[-1]] @ scans[-1].T_world_sensor[:3, :3].T + scans[-1].T_world_sensor[:3, 3]
+    assert np.linalg.norm(first.mean(axis=0) - last.mean(axis=0)) > 5.0

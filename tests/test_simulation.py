@@ -167,3 +167,18 @@ def test_parked_cars_come_and_go(default_route):
 def test_params_reject_unknown_keys():
     with pytest.raises(ValueError):
         SimParams(azimuth_stepz=100)
+
+
+def test_traffic_adds_moving_cars_and_no_traffic_adds_none(tmp_path):
+    from slam.datasets import get_dataset
+    from slam.simulation import SimParams, simulate
+    from slam.simulation.drive import MOVING_CAR
+
+    p = SimParams(num_beams=16, azimuth_steps=360, blocks_x=2, blocks_y=2)
+    calm = get_dataset("kitti", simulate(tmp_path / "calm", seed=2, num_scans=6, params=p))
+    busy = get_dataset("kitti", simulate(tmp_path / "busy", seed=2, num_scans=6, params=p.model_copy(
+        update={"traffic_cars": 40})))
+    assert not any(np.any(calm[k].labels == MOVING_CAR) for k in range(6))
+    assert all(np.any(busy[k].labels == MOVING_CAR) for k in range(6))
+    static = busy[0].labels != MOVING_CAR
+    assert np.count_nonzero(static) > 0.5 * len(static)

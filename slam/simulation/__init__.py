@@ -45,6 +45,8 @@ class SimParams(BaseModel):
     parking_side_probability: float = Field(0.7, ge=0.0, le=1.0)
     car_occupancy: float = Field(0.6, ge=0.0, le=1.0)
     car_persistent_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    # moving cars (SemanticKITTI moving-car): half oncoming, half ahead in the ego's lane
+    traffic_cars: int = Field(0, ge=0)
     # route
     num_scans: int = Field(1200, ge=1)
     speed_mps: float = Field(9.5, gt=0.0)
@@ -79,6 +81,7 @@ def simulate(output_dir: Path, seed: int = 0, *, num_scans: int | None = None, p
     sequence for the same seed, params and length, nothing is regenerated; an interrupted run keeps
     the scans it finished. progress(done, total) is called after every scan.
     """
+    from slam.simulation.drive import RouteTraffic, with_traffic
     from slam.simulation.route import plan_route
     from slam.simulation.sensor import Lidar, LabelledScene
     from slam.simulation.world import build_world
@@ -95,13 +98,15 @@ def simulate(output_dir: Path, seed: int = 0, *, num_scans: int | None = None, p
     stamps = np.arange(n) / params.scan_rate_hz
     writer.begin(stamps, route.pose_at(stamps))
     lidar, presence = Lidar(params), route.car_presence(world, params, seed)
+    traffic = RouteTraffic(route, params, seed) if params.traffic_cars else None
     scene, scene_epoch = None, -1
     for k in range(n):
         if not writer.has_scan(k):
             epoch = route.epoch_of(stamps[k])
             if epoch != scene_epoch:  # the parked cars changed: rebuild the scene (cheap)
                 scene, scene_epoch = LabelledScene([world.static, world.cars(presence[epoch])]), epoch
-            writer.write_scan(k, lidar.scan(scene, route.pose_at, stamps[k], np.random.default_rng([seed, 1, k])))
+            cast_into = scene if traffic is None else with_traffic(scene, traffic.slots(stamps[k]))
+            writer.write_scan(k, lidar.scan(cast_into, route.pose_at, stamps[k], np.random.default_rng([seed, 1, k])))
         if progress is not None:
             progress(k + 1, n)
     writer.finish()

@@ -61,3 +61,17 @@ class MeshBuilder:
             return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.uint32), np.zeros(0, np.uint32))
         v, f, lab, ins = (np.concatenate(x) for x in zip(*self._parts))
         return Mesh(v, f, lab, ins)
+
+
+def car_mesh(slots: np.ndarray, label: int = CAR, instances: np.ndarray | None = None) -> Mesh:
+    """Body and cabin boxes of cars at slots (K,6): x, y, z (ground), yaw, length, width;
+    instances (K,) ids (default 1..K)."""
+    slots = np.asarray(slots, dtype=float).reshape(-1, 6)
+    ids = np.arange(1, len(slots) + 1) if instances is None else np.asarray(instances)
+    b = MeshBuilder()
+    for (x, y, z, yaw, length, width), k in zip(slots, ids):
+        c, s = np.cos(yaw), np.sin(yaw)
+        b.add("box", (x, y, z + 0.25), (length, width, 0.8), label, yaw, int(k))
+        off = -0.1 * length  # cabin sits slightly behind the centre
+        b.add("box", (x + c * off, y + s * off, z + 1.05), (0.5 * length, 0.9 * width, 0.5), label, yaw, int(k))
+    return b.build()

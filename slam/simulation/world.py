@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from slam.simulation.ground import StreetGrid, Terrain, add_ground
-from slam.simulation.mesh import CAR, Mesh, MeshBuilder
+from slam.simulation.mesh import CAR, Mesh, MeshBuilder, car_mesh
 from slam.simulation.town import add_buildings, add_street_furniture
 
 if TYPE_CHECKING:
@@ -33,14 +33,8 @@ class World:
 
     def cars(self, present: np.ndarray) -> Mesh:
         """Mesh of the slots where present (S,) bool is set; instance id = slot index + 1."""
-        b = MeshBuilder()
-        for k in np.flatnonzero(present):
-            x, y, z, yaw, length, width = self.car_slots[k]
-            c, s = np.cos(yaw), np.sin(yaw)
-            b.add("box", (x, y, z + 0.25), (length, width, 0.8), CAR, yaw, k + 1)
-            off = -0.1 * length  # cabin sits slightly behind the centre
-            b.add("box", (x + c * off, y + s * off, z + 1.05), (0.5 * length, 0.9 * width, 0.5), CAR, yaw, k + 1)
-        return b.build()
+        k = np.flatnonzero(present)
+        return car_mesh(self.car_slots[k], CAR, k + 1)
 
 
 def build_world(params: SimParams, seed: int) -> World:
