@@ -82,7 +82,7 @@ def builders(octomap: bool) -> dict:
             return lambda T, p, lab: b.add_scan(T, p, lab, 0.6)
         return make
 
-    out = {"dom": dom, "dom + label votes": dom_attributes, "accumulate": kind("accumulate"), "scan": kind("scan")}
+    out = {"accumulate": kind("accumulate"), "scan": kind("scan"), "dom": dom, "dom + label votes": dom_attributes}
     if octomap:
         try:
             import octomap  # noqa: F401

@@ -53,13 +53,14 @@ class DomConfig(Section):
     log_odds_miss: float = Field(-0.4, lt=0, description="log-odds added to a leaf a ray passed through (p 0.4)")
     clamp_min: float = Field(-2.0, lt=0, description="log-odds clamp (OctoMap: p 0.12)")
     clamp_max: float = Field(3.5, gt=0, description="log-odds clamp (OctoMap: p 0.97)")
-    occupancy_threshold: float = Field(0.6, gt=0.5, lt=1, description="exported leaves have a probability above this")
+    occupancy_threshold: float = Field(0.5, ge=0.5, lt=1, description="exported leaves have a probability above this (OctoMap: 0.5)")
     prune_log_odds: float = Field(0.05, ge=0, description="leaves whose |log-odds| decayed below this are dropped")
-    max_retain: float = Field(0.95, gt=0, le=1, description="motion update: log-odds factor at zero odometry uncertainty")
+    max_retain: float = Field(0.98, gt=0, le=1, description="motion update: log-odds factor at zero odometry uncertainty")
     sigma_ref_m: float = Field(1.0, gt=0, description="... squared when the odometry uncertainty (KISS-ICP's adaptive "
                                "threshold, m) reaches this: retain = max_retain ** (1 + (sigma/sigma_ref)^2)")
     free_margin_m: float = Field(0.5, ge=0, description="a leaf is free when nearer than its pixel's return by this ...")
-    free_margin_per_m: float = Field(0.01, ge=0, description="... plus this much per metre of range")
+    free_margin_fraction: float = Field(0.1, ge=0, lt=1, description="... plus this fraction of the return's range "
+                                        "(grazing beams over the ground land metres beyond the leaf they pass)")
     image_rows: int = Field(64, ge=1, description="free-space range image: elevation pixels over the scan's span")
     image_cols: int = Field(512, ge=8, description="... and azimuth pixels over 360 degrees")
     max_points: int | None = Field(30000, ge=1, description="rays used per scan: a strided subset (None: all)")

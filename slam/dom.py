@@ -9,10 +9,13 @@ Model (all parameters in `DomConfig`):
   (negative); log-odds are clamped to [clamp_min, clamp_max].
 - Free space is found projectively. The scan is binned into a range image (elevation x azimuth
   pixels) holding the nearest return per pixel; a leaf whose centre falls in a pixel, nearer than
-  that pixel's nearest return by more than `free_margin_m + free_margin_per_m * range`, was
+  that pixel's nearest return R by more than `free_margin_m + free_margin_fraction * R`, was
   crossed by the rays of that pixel and nothing in it reflected. This gives, for the leaves we
   store, the set ray traversal would give (up to pixel resolution), at the cost of one projection
-  per leaf instead of a walk per ray. Pixels with no return are unknown, as OctoMap treats rays
+  per leaf instead of a walk per ray. The margin grows with range (`free_margin_fraction` of the
+  pixel's return): at grazing incidence a beam that passes just above a ground leaf lands metres
+  beyond it, and a pixel is taller than the gap between beams, so without it distant ground and
+  walls would be carved away (OctoMap's ray casting has the same failure). Pixels with no return are unknown, as OctoMap treats rays
   without an endpoint. Leaves that were never hit are not stored: their log-odds would be <= 0,
   below any occupancy threshold, so they cannot change the export.
 - Motion update, before each measurement update: every leaf's log-odds is multiplied by
@@ -93,9 +96,10 @@ class RangeImage:
                          self.cols - 1)
         return row * self.cols + col, ok
 
-    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(range of each point (K,), nearest return in its pixel (K,), inf where unknown)."""
-        r, el, az = _spherical(points)
+    def nearest(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(range of each point (K,) given by its sensor-frame coordinates, nearest return in its
+        pixel (K,), inf where unknown)."""
+        r, el, az = _spherical_xyz(*(np.asarray(v, dtype=np.float32) for v in (x, y, z)))  # as the image
         pix, ok = self.pixels(el, az)
         out = np.full(len(r), np.inf, dtype=np.float32)
         out[ok] = self.image[pix[ok]]
@@ -107,7 +111,10 @@ def _pow2(n: int) -> int:
 
 
 def _spherical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    x, y, z = (points[:, i].astype(np.float32) for i in range(3))
+    return _spherical_xyz(*(points[:, i].astype(np.float32) for i in range(3)))
+
+
+def _spherical_xyz(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rho = np.sqrt(x * x + y * y)
     return np.sqrt(rho * rho + z * z), np.arctan2(z, rho), np.arctan2(y, x)
 
@@ -121,9 +128,9 @@ class DynamicOccupancyMap:
 
     def __init__(self, leaf_size: float = 0.3, extent_m: float = 70.0, height_min_m: float = -6.0,
                  height_max_m: float = 13.0, log_odds_hit: float = 0.85, log_odds_miss: float = -0.4,
-                 clamp_min: float = -2.0, clamp_max: float = 3.5, occupancy_threshold: float = 0.6,
-                 prune_log_odds: float = 0.05, max_retain: float = 0.95, sigma_ref_m: float = 1.0,
-                 free_margin_m: float = 0.5, free_margin_per_m: float = 0.01, image_rows: int = 64,
+                 clamp_min: float = -2.0, clamp_max: float = 3.5, occupancy_threshold: float = 0.5,
+                 prune_log_odds: float = 0.05, max_retain: float = 0.98, sigma_ref_m: float = 1.0,
+                 free_margin_m: float = 0.5, free_margin_fraction: float = 0.1, image_rows: int = 64,
                  image_cols: int = 512, max_points: int | None = 30000, compact_fraction: float = 0.25):
         self.leaf = float(leaf_size)
         self.l_hit, self.l_miss = log_odds_hit, log_odds_miss
@@ -131,7 +138,7 @@ class DynamicOccupancyMap:
         self.l_occupied = float(np.log(occupancy_threshold / (1.0 - occupancy_threshold)))
         self.prune = prune_log_odds
         self.max_retain, self.sigma_ref_m = max_retain, sigma_ref_m
-        self.free_margin_m, self.free_margin_per_m = free_margin_m, free_margin_per_m
+        self.free_margin_m, self.free_margin_fraction = free_margin_m, free_margin_fraction
         self.image_rows, self.image_cols = image_rows, image_cols
         self.max_points = max_points
         self.compact_fraction = compact_fraction
@@ -230,10 +237,10 @@ class DynamicOccupancyMap:
         """Slots of the live leaves that the scan's rays passed through."""
         cand = np.flatnonzero(self._alive[: self._n])
         dx, dy, dz = self._px[cand] - t[0], self._py[cand] - t[1], self._pz[cand] - t[2]
-        local = np.stack([R[0, i] * dx + R[1, i] * dy + R[2, i] * dz for i in range(3)], axis=1)  # R^T (p - t)
-        r, nearest = image.nearest(local)
+        local = [R[0, i] * dx + R[1, i] * dy + R[2, i] * dz for i in range(3)]  # R^T (p - t)
+        r, nearest = image.nearest(*local)
         # an empty pixel (inf) is unknown: r < inf would call every leaf behind the sensor free
-        return cand[np.isfinite(nearest) & (r < nearest - (self.free_margin_m + self.free_margin_per_m * r))]
+        return cand[np.isfinite(nearest) & (r < nearest * (1.0 - self.free_margin_fraction) - self.free_margin_m)]
 
     def _hit_update(self, world: list[np.ndarray], attributes: np.ndarray | None, centre: np.ndarray) -> np.ndarray:
         """Add one hit to the leaf of every point (world: x, y, z arrays), creating leaves; returns their slots."""
@@ -245,16 +252,23 @@ class DynamicOccupancyMap:
             world = [c[inside] for c in world]
             attributes = None if attributes is None else attributes[inside]
         cells = self._cells(kx, ky, kz)
+        # One point per cell and scan: every point claims its cell in the index, the last claim
+        # wins, and the index is restored. What follows then runs on leaves, not on points.
         slot = self._index[cells]
+        order = np.arange(len(cells), dtype=np.int32)
+        self._index[cells] = -2 - order
+        rep = np.flatnonzero(self._index[cells] == -2 - order)
+        self._index[cells] = slot
+        kx, ky, kz, cells, slot = kx[rep], ky[rep], kz[rep], cells[rep], slot[rep]
+        world = [c[rep] for c in world]
+        attributes = None if attributes is None else attributes[rep]
         known = slot >= 0
         s = slot[known]
         known[known] = (self._kx[s] == kx[known]) & (self._ky[s] == ky[known]) & (self._kz[s] == kz[known]) \
             & self._alive[s]
         new = np.flatnonzero(~known)
-        if len(new):
-            # one new leaf per distinct cell, placed at the first of its points
-            uniq, first, inv = np.unique(cells[new], return_index=True, return_inverse=True)
-            owner = new[first]
+        if len(new):  # cells are distinct now: one new leaf each, at its point
+            uniq, owner = cells[new], new
             start = self._allocate(len(uniq))
             fresh = np.arange(start, start + len(uniq), dtype=np.int32)
             self._kx[fresh], self._ky[fresh], self._kz[fresh] = kx[owner], ky[owner], kz[owner]
@@ -266,8 +280,8 @@ class DynamicOccupancyMap:
             old = self._index[uniq]
             self._alive[old[old >= 0]] = False  # a dead or out-of-extent leaf that had the cell
             self._index[uniq] = fresh
-            slot[new] = fresh[inv.ravel()]
-        # fancy assignment applies once per distinct leaf: one hit per leaf per scan, as OctoMap
+            slot[new] = fresh
+        # one hit per leaf per scan, as OctoMap
         self._u[slot] += self.l_hit / self._scale
         hits = np.minimum(self._hits[slot], 15) + 1
         self._hits[slot] = hits
@@ -319,12 +333,13 @@ class DynamicOccupancyMap:
             self._compact()
 
     # ---------------------------------------------------------------- export
-    def export(self, T_world_frame: np.ndarray, max_range: float | None = None) -> DomExport:
+    def export(self, T_world_frame: np.ndarray, max_range: float | None = None, since_scan: int = 0) -> DomExport:
         """Occupied leaves (probability above occupancy_threshold) within max_range (m) of the
-        frame's origin, expressed in that frame (T_world_frame (4,4))."""
+        frame's origin, last hit at scan number `since_scan` or later (`scans` counts updates from
+        1), expressed in that frame (T_world_frame (4,4))."""
         n = self._n
         L = self._u[:n] * self._scale
-        occ = np.flatnonzero(self._alive[:n] & (L > self.l_occupied))
+        occ = np.flatnonzero(self._alive[:n] & (L > self.l_occupied) & (self._stamp[:n] >= since_scan))
         T_frame_world = np.linalg.inv(T_world_frame)
         pos = np.stack([self._px[occ], self._py[occ], self._pz[occ]], axis=1).astype(np.float64)
         pts = pos @ T_frame_world[:3, :3].T + T_frame_world[:3, 3]

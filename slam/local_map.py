@@ -113,23 +113,29 @@ class AccumulatedLocalMap(_Travel):
 
 
 class DomLocalMap(_Travel):
-    """Every scan updates one dynamic occupancy map; a keyframe's map is its export around the
-    keyframe, max_range metres, taken half a window of travel later. Labels, when the data has
-    them, vote per leaf as attributes; the export carries the winner as a representative
-    SemanticKITTI id (`labels_from_attributes`), which maps back to the same attribute."""
+    """Every scan updates one dynamic occupancy map; a keyframe's map is its export, taken half a
+    window of travel later: the occupied leaves within max_range metres of the keyframe that were
+    hit during its window (+-window/2 of travel), as for accumulation, with the occupancy the
+    whole history gave them. Labels, when the data has them, vote per leaf as attributes; the
+    export carries the winner as a representative SemanticKITTI id (`labels_from_attributes`),
+    which maps back to the same attribute."""
 
     def __init__(self, config: LocalMapConfig):
         super().__init__(config.window_m)
         self.max_range = config.max_range
         self.map = DynamicOccupancyMap(**config.dom.model_dump())
+        self._travel: deque[tuple[float, int]] = deque(maxlen=max(config.max_scans, 1) * 4)
 
     def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
                  sigma: float = 0.0) -> None:
         self.advance(T_world_scan)
         self.map.update(T_world_scan, points, None if labels is None else attributes_from_labels(labels), sigma)
+        self._travel.append((self.travelled, self.map.scans))
 
     def build(self, T_world_keyframe: np.ndarray, centre: float) -> LocalMap:
-        out = self.map.export(T_world_keyframe, self.max_range)
+        start = centre - self.half_window
+        since = next((k for t, k in self._travel if t >= start), self.map.scans)
+        out = self.map.export(T_world_keyframe, self.max_range, since_scan=since)
         labels = None if out.attributes is None else labels_from_attributes(out.attributes)
         return LocalMap(out.points.astype(np.float32), labels)
 
