@@ -52,10 +52,18 @@ def _reusable(folder: Path, cfg: SlamConfig) -> dict | None:
     metrics, saved = folder / "metrics.json", folder / "config.yaml"
     if not (metrics.is_file() and saved.is_file()):
         return None
-    if yaml.safe_load(saved.read_text()) != yaml.safe_load(dump_config(cfg)):
+    if _relevant(yaml.safe_load(saved.read_text())) != _relevant(yaml.safe_load(dump_config(cfg))):
         logger.warning("%s was run with another config: running it again", folder)
         return None
     return json.loads(metrics.read_text())
+
+
+def _relevant(config: dict) -> dict:
+    """The config without the DOM's settings when the kind is not dom (they do not shape the run)."""
+    lm = dict(config.get("local_map") or {})
+    if lm.get("kind") != "dom":
+        lm.pop("dom", None)
+    return {**config, "local_map": lm}
 
 
 def _row(kind: str, m: dict) -> dict:
