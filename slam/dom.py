@@ -15,8 +15,8 @@ Model (all parameters in `DomConfig`):
   per leaf instead of a walk per ray. The margin grows with range (`free_margin_fraction` of the
   pixel's return): at grazing incidence a beam that passes just above a ground leaf lands metres
   beyond it, and a pixel is taller than the gap between beams, so without it distant ground and
-  walls would be carved away (OctoMap's ray casting has the same failure). Pixels with no return are unknown, as OctoMap treats rays
-  without an endpoint. Leaves that were never hit are not stored: their log-odds would be <= 0,
+  walls would be carved away (OctoMap's ray casting has the same failure). Pixels with no return
+  are unknown, as OctoMap treats rays without an endpoint. Leaves that were never hit are not stored: their log-odds would be <= 0,
   below any occupancy threshold, so they cannot change the export.
 - Motion update, before each measurement update: every leaf's log-odds is multiplied by
   retain = max_retain ** (1 + (sigma / sigma_ref_m)^2), where sigma is the odometry's uncertainty
