@@ -352,7 +352,7 @@ def _describe_all(setup: BenchSetup, built: dict, store: RowStore, todo: dict, p
 
 
 def _describe_pass(seed: int, world, places: np.ndarray, pass_: Pass, descriptors: dict, store: RowStore, bar,
-                   failed: dict[str, str], setup: BenchSetup | None = None) -> None:
+                   failed: dict[str, str], setup: BenchSetup) -> None:
     """One map per place of this pass (per local-map kind with the drive protocol), described by
     each method (timed), then saved per method."""
     from loopclosure.types import LocalMap
@@ -360,13 +360,12 @@ def _describe_pass(seed: int, world, places: np.ndarray, pass_: Pass, descriptor
     scene = world.scene(world.pass_cars(pass_.car_seed))
     rows = {n: ([], [], []) for n in descriptors}
     used_s = []
-    drive = setup is not None and bool(setup.local_maps)
+    drive = bool(setup.local_maps)
     for i, s in enumerate(places):
         rng = np.random.default_rng([seed, 9, pass_.car_seed, i])  # fresh noise per (world, pass, place)
         if drive:
-            extent = (DRIVE_WARMUP_M + setup.local_map_settings("dom").window_m / 2,
-                      setup.local_map_settings("dom").window_m / 2)
-            q = _query_arc(world, float(s), pass_.shift_m, rng, extent)
+            half = setup.local_map_settings("dom").window_m / 2
+            q = _query_arc(world, float(s), pass_.shift_m, rng, (DRIVE_WARMUP_M + half, half))
             maps = drive_local_maps(world, scene, q, rng, pass_.turn_deg, setup)
             used_s.append(q)
         else:
