@@ -16,8 +16,9 @@ Model (all parameters in `DomConfig`):
   pixel's return): at grazing incidence a beam that passes just above a ground leaf lands metres
   beyond it, and a pixel is taller than the gap between beams, so without it distant ground and
   walls would be carved away (OctoMap's ray casting has the same failure). Pixels with no return
-  are unknown, as OctoMap treats rays without an endpoint. Leaves that were never hit are not stored: their log-odds would be <= 0,
-  below any occupancy threshold, so they cannot change the export.
+  are unknown, as OctoMap treats rays without an endpoint. Leaves that were never hit are not
+  stored: their log-odds would be <= 0, below any occupancy threshold, so they cannot change the
+  export.
 - Motion update, before each measurement update: every leaf's log-odds is multiplied by
   retain = max_retain ** (1 + (sigma / sigma_ref_m)^2), where sigma is the odometry's uncertainty
   for the step (KISS-ICP's adaptive correspondence threshold, metres: about three standard
@@ -163,10 +164,6 @@ class DynamicOccupancyMap:
     def num_leaves(self) -> int:
         return int(np.count_nonzero(self._alive[: self._n]))
 
-    @property
-    def index_bytes(self) -> int:
-        return int(self._index.nbytes)
-
     def log_odds(self) -> np.ndarray:
         """(L,) log-odds of the live leaves (order: storage)."""
         live = self._alive[: self._n]
@@ -268,11 +265,11 @@ class DynamicOccupancyMap:
             & self._alive[s]
         new = np.flatnonzero(~known)
         if len(new):  # cells are distinct now: one new leaf each, at its point
-            uniq, owner = cells[new], new
+            uniq = cells[new]
             start = self._allocate(len(uniq))
             fresh = np.arange(start, start + len(uniq), dtype=np.int32)
-            self._kx[fresh], self._ky[fresh], self._kz[fresh] = kx[owner], ky[owner], kz[owner]
-            self._px[fresh], self._py[fresh], self._pz[fresh] = (c[owner] for c in world)
+            self._kx[fresh], self._ky[fresh], self._kz[fresh] = kx[new], ky[new], kz[new]
+            self._px[fresh], self._py[fresh], self._pz[fresh] = (c[new] for c in world)
             for name in ("_u", "_hits", "_stamp"):
                 getattr(self, name)[fresh] = 0
             self._alive[fresh] = True
