@@ -48,6 +48,7 @@ class DescriptorIndex:
         self._stamps: list[float] = []
         self._keys: list[np.ndarray] = []
         self._descriptions: list[Description] = []
+        self._always: list[bool] = []
         self._key_array = np.zeros((0, 0), dtype=np.float32)
         self._tree: cKDTree | None = None
         self._tree_size = 0  # the tree holds entries [0, _tree_size)
@@ -55,8 +56,9 @@ class DescriptorIndex:
     def __len__(self) -> int:
         return len(self._ids)
 
-    def add(self, keyframe_id: int, stamp: float, description: Description) -> None:
-        """Insert one keyframe's description; stamp in seconds."""
+    def add(self, keyframe_id: int, stamp: float, description: Description, always_eligible: bool = False) -> None:
+        """Insert one keyframe's description; stamp in seconds. always_eligible: every query may
+        match it, whatever the exclusion window (a saved map's keyframes, added before the run's)."""
         key = np.asarray(description.key, dtype=np.float32).ravel()
         if self._keys and key.shape != self._keys[0].shape:
             from slam.errors import ConfigError
@@ -66,12 +68,18 @@ class DescriptorIndex:
         self._stamps.append(float(stamp))
         self._keys.append(key)
         self._descriptions.append(description)
+        self._always.append(bool(always_eligible))
+
+    def descriptions(self) -> list[Description]:
+        """Every stored description, in insertion order."""
+        return list(self._descriptions)
 
     def eligible(self, keyframe_id: int, stamp: float) -> np.ndarray:
         """(len,) bool: which stored entries a query by `keyframe_id` at `stamp` (s) may match."""
         ids = np.asarray(self._ids)
         stamps = np.asarray(self._stamps)
-        return (keyframe_id - ids > self.exclusion_keyframes) & (stamp - stamps >= self.exclusion_seconds)
+        recent = (keyframe_id - ids > self.exclusion_keyframes) & (stamp - stamps >= self.exclusion_seconds)
+        return recent | np.asarray(self._always, dtype=bool)
 
     def _keys_upto(self, n: int) -> np.ndarray:
         if len(self._key_array) < n:

@@ -84,15 +84,76 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
         topic: Optional[str] = TOPIC_OPT, config: Optional[Path] = typer.Option(None, "--config", "-c"),
         output: Optional[Path] = typer.Option(None, "--output", "-o", help="results folder (default results/<time>_<name>)"),
         descriptor: Optional[str] = DESC_OPT, local_map: Optional[str] = LOCAL_MAP_OPT,
+        odometry: Optional[Path] = typer.Option(
+            None, "--odometry", help="your odometry instead of KISS-ICP: a KITTI or TUM pose file (frame: see "
+                                     "--odometry-frame), paired with scans by index or timestamp (odometry.external.match)"),
+        odometry_frame: str = typer.Option("gt", help="frame of the --odometry poses: gt = the dataset's ground-truth "
+                                                      "frame (KITTI: left camera), sensor = the LiDAR"),
+        odometry_topic: Optional[str] = typer.Option(
+            None, help="rosbag: take the odometry from this nav_msgs/Odometry or tf topic of the same bag"),
+        tf_child: Optional[str] = typer.Option(None, help="with a tf --odometry-topic: the child frame (the LiDAR's)"),
+        session: Optional[Path] = typer.Option(None, "--session", help="a saved session to close loops into (kept fixed)"),
+        save_session: Optional[Path] = typer.Option(None, "--save-session", help="save this run (joined with --session) here"),
+        start_scan: int = typer.Option(0, "--start-scan", help="skip the scans before this index"),
         max_scans: Optional[int] = typer.Option(None, "--max-scans", help="stop after this many scans"),
         progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Run full SLAM with loop closure on a sequence and write the results folder."""
     from slam.datasets import get_dataset
+    from slam.datasets.base import Subsequence
     from slam.runner import run_sequence
+    from slam.session import load_session
 
     cfg = _config(config, descriptor, local_map)
     dataset = get_dataset(dataloader, data, sequence=sequence, topic=topic)
-    _print_summary(run_sequence(dataset, cfg, output, progress=progress, max_scans=max_scans))
+    if start_scan:
+        dataset = Subsequence(dataset, start_scan)
+    external = _external_odometry(dataset, data, cfg, odometry, odometry_frame, odometry_topic, tf_child)
+    saved = load_session(session) if session is not None else None
+    _print_summary(run_sequence(dataset, cfg, output, progress=progress, max_scans=max_scans, odometry=external,
+                                session=saved, save_to=save_session))
+
+
+def _external_odometry(dataset, data: Path, cfg, path: Optional[Path], frame: str, topic: Optional[str],
+                       tf_child: Optional[str]):
+    """The ExternalOdometry the options ask for (a pose file or a bag topic), or None for KISS-ICP."""
+    from slam.errors import ConfigError
+
+    if path is None and topic is None:
+        return None
+    if path is not None and topic is not None:
+        raise ConfigError("give either --odometry FILE or --odometry-topic TOPIC, not both")
+    if frame not in ("gt", "sensor"):
+        raise ConfigError(f"--odometry-frame must be gt or sensor, not {frame!r}")
+    from slam.datasets.odometry_source import load_bag_odometry, load_odometry
+
+    ext = cfg.odometry.external
+    limits = dict(max_gap_s=ext.max_gap_s, max_speed_mps=ext.max_speed_mps, max_rot_deg_per_s=ext.max_rot_deg_per_s)
+    stamps = dataset.stamps()
+    if topic is not None:
+        bag = getattr(getattr(dataset, "base", dataset), "root", data)
+        return load_bag_odometry(bag, topic, len(dataset), stamps, child_frame=tf_child, **limits)
+    to_sensor = dataset.from_gt_frame if frame == "gt" else None
+    return load_odometry(path, len(dataset), stamps, match=ext.match, to_sensor=to_sensor, **limits)
+
+
+@app.command()
+@user_errors
+def relocalize(session: Path = typer.Argument(..., help="a session folder saved by `pse-slam run --save-session`"),
+               data: Path = typer.Argument(..., help="a scan file (.bin/.pcd/.ply) or a dataset (as for `run`)"),
+               dataloader: str = LOADER_OPT, sequence: Optional[str] = SEQ_OPT, topic: Optional[str] = TOPIC_OPT,
+               scan: Optional[str] = typer.Option(None, "--scan", help="dataset scan indices, e.g. 0,10,20 (default: all)"),
+               config: Optional[Path] = typer.Option(None, "--config", "-c"),
+               descriptor: Optional[str] = DESC_OPT,
+               output: Optional[Path] = typer.Option(None, "--output", "-o", help="also write the answers to this CSV")) -> None:
+    """Pose of single scans in a saved map (map frame, LiDAR), or "lost" when no saved place verifies."""
+    from slam.relocalize import relocalize_scans
+    from slam.session import load_session
+
+    saved = load_session(session)
+    cfg = _config(config, descriptor or saved.descriptor)
+    indices = _csv_list(scan, int)
+    for line in relocalize_scans(saved, cfg, data, dataloader, sequence, topic, indices, output):
+        typer.echo(line)
 
 
 @app.command()

@@ -27,6 +27,23 @@ class DataConfig(Section):
     scan_rate_hz: float = Field(10.0, gt=0, description="assumed rate when the dataset has no timestamps")
 
 
+class ExternalOdometryConfig(Section):
+    """Poses from the user's own odometry (`--odometry FILE`, a bag topic, or the library back-end)."""
+
+    match: Literal["auto", "index", "timestamp"] = Field(
+        "auto", description="pair poses with scans by index, by timestamp (SE(3) interpolation), or auto: "
+                            "by timestamp when the file has stamps overlapping the scans', else by index")
+    max_gap_s: float = Field(0.5, gt=0, description="a scan between two odometry samples farther apart than this has no pose")
+    max_speed_mps: float = Field(40.0, gt=0, description="a step faster than this is a jump: reported, and its "
+                                 "graph edge down-weighted")
+    max_rot_deg_per_s: float = Field(180.0, gt=0, description="... or one turning faster than this")
+    jump_sigma_scale: float = Field(100.0, ge=1, description="sigmas of a keyframe edge across a jump are multiplied by this")
+    sigma_m: float = Field(0.3, gt=0, description="odometry uncertainty per step given to the DOM when no "
+                           "covariance comes with the poses (m; KISS-ICP's threshold plays this part otherwise)")
+    use_covariance: bool = Field(True, description="keyframe edges from the summed per-step covariances when "
+                                 "the odometry provides them, else the pose_graph noise model")
+
+
 class OdometryConfig(Section):
     voxel_size: float | None = Field(None, description="KISS-ICP map voxel (m); default max_range/100")
     max_points_per_voxel: int = 20
@@ -35,6 +52,7 @@ class OdometryConfig(Section):
     max_num_iterations: int = 500
     convergence_criterion: float = 1e-4
     max_num_threads: int = 0
+    external: ExternalOdometryConfig = ExternalOdometryConfig()
 
 
 class KeyframeConfig(Section):
@@ -154,6 +172,21 @@ class PoseGraphConfig(Section):
     extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")
 
 
+class SessionConfig(Section):
+    """Runs against a saved session (multi-session mapping)."""
+
+    alignment_loops: int = Field(2, ge=1, description="accepted loops into the saved map that must agree before "
+                                 "the new run is placed in the map's frame")
+    alignment_tolerance_m: float = Field(2.0, gt=0, description="... agreeing within this translation (m)")
+    alignment_tolerance_deg: float = Field(5.0, gt=0, description="... and this rotation (deg)")
+    map_voxel_size: float = Field(0.5, gt=0, description="saved local maps are downsampled to this (m)")
+
+
+class RelocalizationConfig(Section):
+    num_candidates: int = Field(10, ge=1, description="keyframes of the saved map verified per query scan")
+    yaw_steps: int = Field(2, ge=1, description="ICP starts per candidate: the descriptor yaw, plus turns of 360/this")
+
+
 class OutputConfig(Section):
     flush_every_keyframes: int = Field(50, ge=1, description="rewrite pose files this often during a run")
 
@@ -166,6 +199,8 @@ class SlamConfig(Section):
     loop_closure: LoopClosureConfig = LoopClosureConfig()
     verification: VerificationConfig = VerificationConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+    session: SessionConfig = SessionConfig()
+    relocalization: RelocalizationConfig = RelocalizationConfig()
     output: OutputConfig = OutputConfig()
 
 

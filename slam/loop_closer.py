@@ -29,6 +29,7 @@ class LoopRecord:
     match_scan: int
     distance: float
     result: VerificationResult
+    in_map: bool = False  # the match is a keyframe of a saved session (match_scan indexes its scans)
 
 
 @dataclass
@@ -60,13 +61,30 @@ class LoopCloser:
                                      exclusion_seconds=loop.exclusion_seconds)
         self.verifier = get_verifier(verification)
         self.timer = timer
-        self.keyframes: list[Keyframe] = []
+        self.keyframes: list[Keyframe] = []  # position = keyframe id (a saved map's come first)
         self.queries: list[RetrievalRecord] = []
+        self.first_id = 0  # ids below are a saved map's keyframes
 
-    def process(self, kf: Keyframe, graph_pose) -> list[LoopRecord]:
+    def add_map(self, session) -> None:
+        """Make a saved session's keyframes (slam.session.Session) searchable by every query,
+        whatever the time gap; they keep their ids 0..K-1, so this run's ids start at K."""
+        if self.keyframes:
+            raise RuntimeError("add_map must come before the first keyframe")
+        for kf, description in zip(session.keyframes, session.descriptions):
+            self.index.add(kf.id, kf.stamp, description, always_eligible=True)
+            self.keyframes.append(kf)
+        self.first_id = len(self.keyframes)
+
+    def descriptions(self) -> list:
+        """Descriptions of every keyframe, in id order (the saved map's first)."""
+        return self.index.descriptions()
+
+    def process(self, kf: Keyframe, graph_pose, same_frame=None) -> list[LoopRecord]:
         """Describe `kf`, query older keyframes, verify the best candidates.
 
         graph_pose(id) -> current (4,4) estimate of a keyframe's pose, for the initial guess.
+        same_frame(id) -> whether that estimate is in the query's frame (False for a saved map's
+        keyframe before the run is aligned to it: ICP then starts from the descriptor's yaw only).
         """
         with self.timer("descriptor"):
             description = self.descriptor.describe(kf.local_map)
@@ -79,20 +97,25 @@ class LoopCloser:
         for cand in candidates[: self.config.max_verifications]:
             if cand.distance > self.max_distance:
                 break
-            records.append(self._verify(kf, cand, graph_pose))
+            records.append(self._verify(kf, cand, graph_pose, same_frame))
         return records
 
-    def _verify(self, kf: Keyframe, cand: LoopCandidate, graph_pose) -> LoopRecord:
+    def _verify(self, kf: Keyframe, cand: LoopCandidate, graph_pose, same_frame) -> LoopRecord:
         match = self.keyframes[cand.match]
-        T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id))
+        known = same_frame is None or same_frame(match.id)
+        T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id)) if known else None
         with self.timer("verification"):
             result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw),
                                           keys=(kf.id, match.id))
         logger.debug("loop %d->%d d=%.3f: %s", kf.id, match.id, cand.distance, result.reason)
-        return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result)
+        return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result,
+                          in_map=match.id < self.first_id)
 
     def _record_query(self, kf: Keyframe, candidates: list[LoopCandidate]) -> None:
+        """Top-1 retrieval within this run (loop precision/recall needs one ground-truth frame)."""
         eligible = np.flatnonzero(self.index.eligible(kf.id, kf.stamp))
+        eligible = eligible[eligible >= self.first_id]
+        candidates = [c for c in candidates if c.match >= self.first_id]
         upto = self.keyframes[eligible[-1]].scan if eligible.size else -1
         if candidates:
             best = candidates[0]

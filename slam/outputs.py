@@ -42,30 +42,40 @@ class ResultsWriter:
         self.folder = folder
         self._to_gt = to_gt_frame
         self._anchor = anchor  # world frame of the outputs: the first ground-truth pose, or identity
+        self._pose_anchor = None
         self._odom = open(folder / "odometry_kitti.txt", "w")
         self._loops_file = open(folder / "loops.csv", "w", newline="")
         self._loops = csv.writer(self._loops_file)
         self._loops.writerow(LOOP_COLUMNS)
         self._loops_file.flush()
 
-    def _out(self, poses: np.ndarray) -> np.ndarray:
-        return self._to_gt(self._anchor @ poses)
+    def _out(self, poses: np.ndarray, anchor: np.ndarray | None = None) -> np.ndarray:
+        return self._to_gt((self._anchor if anchor is None else anchor) @ poses)
+
+    def set_anchor(self, anchor: np.ndarray | None) -> None:
+        """World frame of the optimised pose files from now on (None: the run's own); the
+        odometry file keeps the run's own."""
+        self._pose_anchor = anchor
 
     def write_odometry(self, T_world_scan: np.ndarray) -> None:
         row = geometry.to_kitti_rows(self._out(T_world_scan[None]))[0]
         self._odom.write(" ".join(f"{v:.9g}" for v in row) + "\n")
 
     def write_loop(self, rec: LoopRecord) -> None:
-        r = rec.result
-        self._loops.writerow([rec.query_scan, rec.match_scan, f"{rec.distance:.6g}", f"{r.fitness:.4f}",
-                              f"{r.rmse:.4f}", f"{r.overlap:.4f}", int(r.accepted), r.reason,
-                              *(f"{v:.9g}" for v in geometry.to_xyz_quat(r.T_match_query))])
+        self._loops.writerow(_loop_row(rec))
         self._loops_file.flush()
+
+    def write_loops_file(self, name: str, records: list[LoopRecord]) -> None:
+        """A loops.csv-like table of `records` (loops into a saved map: `match` indexes its scans)."""
+        with open(self.folder / name, "w", newline="") as f:
+            out = csv.writer(f)
+            out.writerow(LOOP_COLUMNS)
+            out.writerows(_loop_row(r) for r in records)
 
     def flush_poses(self, poses: np.ndarray, stamps: np.ndarray) -> None:
         """Rewrite poses_kitti.txt / poses_tum.txt with the current optimised per-scan poses."""
         self._odom.flush()
-        out = self._out(poses)
+        out = self._out(poses, self._pose_anchor)
         write_kitti(self.folder / "poses_kitti.txt", out)
         write_tum(self.folder / "poses_tum.txt", stamps[: len(out)], out)
 
@@ -77,6 +87,12 @@ class ResultsWriter:
     def close(self) -> None:
         self._odom.close()
         self._loops_file.close()
+
+
+def _loop_row(rec: LoopRecord) -> list:
+    r = rec.result
+    return [rec.query_scan, rec.match_scan, f"{rec.distance:.6g}", f"{r.fitness:.4f}", f"{r.rmse:.4f}",
+            f"{r.overlap:.4f}", int(r.accepted), r.reason, *(f"{v:.9g}" for v in geometry.to_xyz_quat(r.T_match_query))]
 
 
 def _json_default(value):

@@ -10,6 +10,7 @@ from slam import geometry
 from slam.config import SlamConfig
 from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
+from slam.session import Session
 from slam.local_map import get_local_map
 from slam.loop_closer import LoopCloser, LoopRecord
 from slam.odometry import KissOdometry, azimuth_timestamps
@@ -36,51 +37,99 @@ def resolve_azimuth_times(config: SlamConfig, dataset) -> bool:
 
 
 class SlamPipeline:
-    """Feed scans in order with `process_scan`; read poses at any time.
+    """Feed scans in order with `process_scan` (KISS-ICP odometry) or `process_pose` (poses from
+    an odometry of your own); read poses at any time.
 
-    Frames: every pose is T_world_sensor (4x4) with the world = the first scan's sensor frame.
+    Frames: every pose is T_world_sensor (4x4). The world is the odometry's world frame (the
+    first scan's sensor frame for KISS-ICP); with a saved `session`, it becomes the session's map
+    frame once enough loops into the map agree (`aligned`), and stays the odometry's until then.
     """
 
-    def __init__(self, config: SlamConfig, azimuth_times: bool = False):
+    def __init__(self, config: SlamConfig, azimuth_times: bool = False, session: Session | None = None):
         """azimuth_times: derive per-point times from azimuth for frames without them (see
-        `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset."""
+        `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset.
+        session: a saved map to close loops into; it stays fixed, this run is joined to it."""
         self.config = config
         self.azimuth_times = azimuth_times
         self.timer = StageTimer()
-        self.odometry = KissOdometry(config.data, config.odometry)
+        self._kiss: KissOdometry | None = None  # made on the first process_scan
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.local_map = get_local_map(config.local_map)
-        self.graph = PoseGraph(config.pose_graph.robust_kernel, config.pose_graph.kernel_width,
-                               extra_iterations=config.pose_graph.extra_iterations)
+        self.session = session
+        self.first_id = 0 if session is None else session.num_keyframes  # keyframe ids of this run start here
+        self.aligned = session is None
+        self.alignment: np.ndarray | None = None  # T_map_odometry once aligned to a session
+        self.graph = self._new_graph(anchor_first=True)
         self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer)
                             if config.loop_closure.enabled else None)
+        if session is not None and self.loop_closer is not None:
+            self.loop_closer.add_map(session)
         self.keyframes: list[Keyframe] = []
         self.odom_poses: list[np.ndarray] = []
-        self.scan_keyframe: list[int] = []  # keyframe each scan hangs from
+        self.scan_keyframe: list[int] = []  # position in self.keyframes each scan hangs from
         self.loops: list[LoopRecord] = []
+        self.jumps = 0  # keyframe edges down-weighted because the odometry jumped
         self._pending: list[tuple[Keyframe, float]] = []  # keyframes waiting for their local map
         self._leading_skips = 0
+        self._edges: list[tuple] = []  # factors of this run, replayed when it is aligned to the session
+        self._unaligned: list[LoopRecord] = []  # accepted loops into the session, before alignment
+        self._step_cov = np.zeros((6, 6))  # summed step covariance since the last keyframe
+        self._cov_complete = True
+        self._jumped = False
+
+    @property
+    def odometry(self) -> KissOdometry:
+        if self._kiss is None:
+            self._kiss = KissOdometry(self.config.data, self.config.odometry)
+        return self._kiss
+
+    def _new_graph(self, anchor_first: bool) -> PoseGraph:
+        pg = self.config.pose_graph
+        return PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
+                         anchor_first=anchor_first)
 
     def process_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
-        """Register one scan (sensor frame), update the keyframe graph, close loops."""
+        """Register one scan (sensor frame) with KISS-ICP, update the keyframe graph, close loops."""
         times = frame.timestamps
         if times is None and self.azimuth_times:
             times = azimuth_timestamps(frame.points)
         with self.timer("odometry"):
             odom = self.odometry.register(frame.points, times)
+        return self._add(index, stamp, odom.T_world_scan, odom.points, frame.labels, odom.sigma)
+
+    def process_pose(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray,
+                     covariance: np.ndarray | None = None, jump: bool = False) -> ScanResult:
+        """Add one scan at a pose from an external odometry: T_odom (4,4) is T_odom_sensor, the
+        LiDAR in the odometry's world frame. The points are used as given (deskew them in the
+        odometry). covariance: (6,6) of the step from the previous scan to this one, rotation (rad)
+        first, then translation (m); summed between keyframes into the edge's noise when
+        `odometry.external.use_covariance`. jump: the step into this scan is not to be trusted
+        (the edge across it gets sigmas times `jump_sigma_scale`, so loops can correct it)."""
+        ext = self.config.odometry.external
+        if covariance is not None and ext.use_covariance:
+            cov = np.asarray(covariance, dtype=float).reshape(6, 6)
+            self._step_cov += cov
+            sigma = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
+        else:
+            self._cov_complete = False
+            sigma = ext.sigma_m
+        self._jumped |= bool(jump)
+        return self._add(index, stamp, np.asarray(T_odom, dtype=float), frame.points, frame.labels, sigma)
+
+    def _add(self, index: int, stamp: float, T_odom: np.ndarray, points: np.ndarray,
+             labels: np.ndarray | None, sigma: float) -> ScanResult:
         with self.timer("local_map"):
-            self.local_map.add_scan(odom.T_world_scan, odom.points, frame.labels, odom.sigma)
-        result = ScanResult(index, odom.T_world_scan)
-        if self.selector.is_keyframe(odom.T_world_scan):
-            self.selector.accept(odom.T_world_scan)
-            result.keyframe = self._new_keyframe(index, stamp, odom.T_world_scan)
+            self.local_map.add_scan(T_odom, points, labels, sigma)
+        result = ScanResult(index, T_odom)
+        if self.selector.is_keyframe(T_odom):
+            self.selector.accept(T_odom)
+            result.keyframe = self._new_keyframe(index, stamp, T_odom)
         for _ in range(1 + (self._leading_skips if not self.odom_poses else 0)):
-            self.odom_poses.append(odom.T_world_scan)
-            self.scan_keyframe.append(self.keyframes[-1].id)
+            self.odom_poses.append(T_odom)
+            self.scan_keyframe.append(len(self.keyframes) - 1)
         while self._pending and self.local_map.ready(self._pending[0][1]):
             result.loops.extend(self._finish_keyframe(*self._pending.pop(0)))
         return result
-
     def finish(self) -> list[LoopRecord]:
         """End of the sequence: build the maps of keyframes still waiting for scans, close their loops."""
         records = []
@@ -103,42 +152,109 @@ class SlamPipeline:
         prev = self.odom_poses[-1]
         delta = geometry.inv(self.odom_poses[-2]) @ prev if len(self.odom_poses) > 1 else np.eye(4)
         self.odom_poses.append(prev @ delta)
-        self.scan_keyframe.append(self.keyframes[-1].id)
+        self.scan_keyframe.append(len(self.keyframes) - 1)
         return True
 
     def _new_keyframe(self, index: int, stamp: float, T_odom: np.ndarray) -> Keyframe:
         """Add the keyframe to the graph now; its local map (and loop search) waits for later scans."""
-        kf = Keyframe(len(self.keyframes), index, stamp, T_odom.copy())
+        kf = Keyframe(self.first_id + len(self.keyframes), index, stamp, T_odom.copy())
         self._pending.append((kf, self.local_map.travelled))
         with self.timer("graph_update"):
             if self.keyframes:
                 prev = self.keyframes[-1]
                 T_prev_kf = geometry.inv(prev.T_odom) @ T_odom
                 guess = self.graph.pose(prev.id) @ T_prev_kf
+                info = self._odometry_information(T_prev_kf)
                 self.graph.add_keyframe(kf.id, guess)
-                self.graph.add_odometry(prev.id, kf.id, T_prev_kf, self._odometry_information(T_prev_kf))
+                self.graph.add_odometry(prev.id, kf.id, T_prev_kf, info)
+                self._edges.append(("odometry", prev.id, kf.id, T_prev_kf, info))
             else:
-                self.graph.add_keyframe(kf.id, T_odom)
+                self.graph.add_keyframe(kf.id, self.alignment @ T_odom if self.alignment is not None else T_odom)
+        self._step_cov, self._cov_complete, self._jumped = np.zeros((6, 6)), True, False
         self.keyframes.append(kf)
         return kf
 
     def _odometry_information(self, T_rel: np.ndarray) -> np.ndarray:
-        """Stated noise model: sigma = floor + rate * distance, per axis, rotation and translation."""
-        pg = self.config.pose_graph
-        dist = float(np.linalg.norm(T_rel[:3, 3]))
-        trans = pg.odom_trans_sigma_m + pg.odom_trans_sigma_per_m * dist
-        rot = np.radians(pg.odom_rot_sigma_deg + pg.odom_rot_sigma_deg_per_m * dist)
-        return sigmas_to_information(rot, trans)
+        """The edge's information: the inverse of the summed step covariances when every step had
+        one, else the stated noise model (sigma = floor + rate * distance, per axis); divided by
+        jump_sigma_scale^2 when the odometry jumped on the way."""
+        pg, ext = self.config.pose_graph, self.config.odometry.external
+        if self._cov_complete and np.trace(self._step_cov) > 0:
+            info = np.linalg.inv(self._step_cov + 1e-12 * np.eye(6))
+        else:
+            dist = float(np.linalg.norm(T_rel[:3, 3]))
+            trans = pg.odom_trans_sigma_m + pg.odom_trans_sigma_per_m * dist
+            rot = np.radians(pg.odom_rot_sigma_deg + pg.odom_rot_sigma_deg_per_m * dist)
+            info = sigmas_to_information(rot, trans)
+        if self._jumped:
+            self.jumps += 1
+            info = info / ext.jump_sigma_scale**2
+        return info
+
+    def pose(self, keyframe_id: int) -> np.ndarray:
+        """Current estimate of a keyframe's pose: the saved map's for session keyframes."""
+        if keyframe_id < self.first_id:
+            return self.session.T_map[keyframe_id]
+        return self.graph.pose(keyframe_id)
+
+    def _same_frame(self, keyframe_id: int) -> bool:
+        """Whether pose(keyframe_id) is in the same frame as this run's poses (for ICP guesses)."""
+        return self.aligned or keyframe_id >= self.first_id
 
     def _close_loops(self, kf: Keyframe) -> list[LoopRecord]:
-        records = [] if self.loop_closer is None else self.loop_closer.process(kf, self.graph.pose)
+        records = [] if self.loop_closer is None else self.loop_closer.process(kf, self.pose, self._same_frame)
         with self.timer("graph_update"):
             for rec in records:
-                if rec.result.accepted:
-                    self.graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
+                if not rec.result.accepted:
+                    continue
+                if rec.in_map and not self.aligned:
+                    self._unaligned.append(rec)
+                    continue
+                self._add_loop(rec)
+            if not self.aligned and self._unaligned:
+                self._try_align()
             self.graph.optimize()
         self.loops.extend(records)
         return records
+
+    def _add_loop(self, rec: LoopRecord) -> None:
+        if rec.in_map and rec.match not in self.graph:
+            self.graph.add_fixed(rec.match, self.session.T_map[rec.match])
+        self.graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
+        if not rec.in_map:
+            self._edges.append(("loop", rec.match, rec.query, rec.result.T_match_query, rec.result.information))
+
+    def _try_align(self) -> None:
+        """Place this run in the session's map once `session.alignment_loops` accepted loops into
+        the map imply the same T_map_odometry (within the tolerances); the graph is then rebuilt
+        in the map frame with the session's keyframes fixed and no prior of its own."""
+        cfg = self.config.session
+        implied = [self.session.T_map[r.match] @ r.result.T_match_query @ geometry.inv(self.graph.pose(r.query))
+                   for r in self._unaligned]
+        best: list[int] = []
+        for A in implied:
+            errors = [geometry.pose_error(A, B) for B in implied]
+            agree = [j for j, (m, deg) in enumerate(errors)
+                     if m <= cfg.alignment_tolerance_m and deg <= cfg.alignment_tolerance_deg]
+            best = agree if len(agree) > len(best) else best
+        if len(best) < cfg.alignment_loops:
+            return
+        A = implied[best[-1]]
+        current = {k.id: self.graph.pose(k.id) for k in self.keyframes}
+        self.graph = self._new_graph(anchor_first=False)
+        for k in self.keyframes:
+            self.graph.add_keyframe(k.id, A @ current[k.id])
+        for kind, i, j, T, info in self._edges:
+            (self.graph.add_odometry if kind == "odometry" else self.graph.add_loop)(i, j, T, info)
+        for j in best:
+            self._add_loop(self._unaligned[j])
+        for j, rec in enumerate(self._unaligned):
+            if j not in best:  # verified, but contradicted by the loops that placed the run
+                rec.result.accepted, rec.result.reason = False, "disagrees with the map alignment"
+                logger.warning("loop %d->%d into the saved map disagrees with the alignment; rejected",
+                               rec.query, rec.match)
+        self.aligned, self.alignment, self._unaligned = True, A, []
+        logger.info("aligned to the saved map with %d loops", len(best))
 
     def keyframe_poses(self) -> np.ndarray:
         """(K,4,4) optimised keyframe poses."""

@@ -1,7 +1,7 @@
 """Pose graph on GTSAM iSAM2. The only module of pse-slam that imports gtsam.
 
 Variables are keyframe poses T_world_keyframe (4x4, sensor frame). Factors:
-a prior on the first keyframe, odometry between-factors with a Gaussian noise model, and loop
+a prior on the first keyframe (or on the fixed keyframes of a saved map), odometry between-factors with a Gaussian noise model, and loop
 between-factors behind a robust kernel. Information matrices are 6x6 in GTSAM's Pose3 tangent
 order: rotation (rad) first, then translation (m).
 """
@@ -33,7 +33,9 @@ class PoseGraph:
 
     def __init__(self, robust_kernel: str = "cauchy", kernel_width: float = 1.0,
                  relinearize_threshold: float = 0.01, prior_sigma: float = 1e-6,
-                 extra_iterations: int = 3):
+                 extra_iterations: int = 3, anchor_first: bool = True):
+        """anchor_first: the first keyframe added gets a prior fixing it (False when the caller
+        anchors the graph itself with `add_fixed`)."""
         if robust_kernel not in _KERNELS:
             raise ValueError(f"unknown robust kernel {robust_kernel!r}; one of {sorted(_KERNELS)}")
         params = gtsam.ISAM2Params()
@@ -48,6 +50,7 @@ class PoseGraph:
         self._all_factors = gtsam.NonlinearFactorGraph()  # kept for g2o export
         self._estimate = gtsam.Values()
         self._loops_since_update = 0
+        self._anchor_first = anchor_first
         self.num_loops = 0
 
     def __len__(self) -> int:
@@ -57,9 +60,17 @@ class PoseGraph:
         """Add a variable with its initial estimate; the first one added gets the prior (fixed)."""
         pose = gtsam.Pose3(np.asarray(T_world_keyframe, dtype=float))
         self._new_values.insert(key, pose)
-        if len(self) == 1:
-            noise = gtsam.noiseModel.Isotropic.Sigma(6, self._prior_sigma)
-            self._add(gtsam.PriorFactorPose3(key, pose, noise))
+        if len(self) == 1 and self._anchor_first:
+            self._add(gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Isotropic.Sigma(6, self._prior_sigma)))
+
+    def add_fixed(self, key: int, T_world_keyframe: np.ndarray) -> None:
+        """A variable held at T_world_keyframe by a tight prior (a keyframe of a saved map)."""
+        pose = gtsam.Pose3(np.asarray(T_world_keyframe, dtype=float))
+        self._new_values.insert(key, pose)
+        self._add(gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Isotropic.Sigma(6, self._prior_sigma)))
+
+    def __contains__(self, key: int) -> bool:
+        return self._estimate.exists(key) or self._new_values.exists(key)
 
     def add_odometry(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
         """Between-factor from keyframe i to j: T_i_j = inv(T_world_i) @ T_world_j."""

@@ -18,7 +18,7 @@ def run_metrics(pipeline: SlamPipeline, dataset: Dataset, poses: np.ndarray, sta
                 skipped: int, wall_s: float) -> dict:
     """Everything measurable about a finished run; trajectory/loop metrics only with ground truth."""
     n = len(poses)
-    accepted = [r for r in pipeline.loops if r.result.accepted]
+    accepted = [r for r in pipeline.loops if r.result.accepted and not r.in_map]
     metrics: dict = {
         "num_scans": n, "num_keyframes": len(pipeline.keyframes), "skipped_scans": skipped,
         "loops": {"verified": len(pipeline.loops), "accepted": len(accepted),

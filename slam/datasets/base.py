@@ -92,3 +92,35 @@ def normalise_times(times: np.ndarray) -> np.ndarray:
     if hi > lo:
         out[finite] = (t[finite] - lo) / (hi - lo)
     return out
+
+
+class Subsequence:
+    """Scans [start, stop) of another dataset, re-indexed from 0, with its ground truth and
+    stamps cut the same way (a second session over part of a sequence, for example)."""
+
+    def __init__(self, dataset: Dataset, start: int = 0, stop: int | None = None):
+        n = len(dataset)
+        self.base, self.start = dataset, max(0, min(int(start), n))
+        self.stop = n if stop is None else max(self.start, min(int(stop), n))
+        self.name = f"{dataset.name}[{self.start}:{self.stop}]"
+        gt = dataset.gt_poses
+        self.gt_poses = None if gt is None else gt[self.start:self.stop]
+        self.azimuth_times = getattr(dataset, "azimuth_times", False)
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __getitem__(self, index: int) -> Frame:
+        frame = self.base[self.start + checked_index(index, len(self))]
+        frame.index -= self.start
+        return frame
+
+    def stamps(self) -> np.ndarray | None:
+        stamps = self.base.stamps()
+        return None if stamps is None else np.asarray(stamps)[self.start:self.stop]
+
+    def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        return self.base.to_gt_frame(poses)
+
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        return self.base.from_gt_frame(poses)

@@ -111,3 +111,7 @@ class FolderDataset:
     def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
         """Identity: there is no separate ground-truth frame."""
         return np.asarray(poses)
+
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        """Identity, the inverse of to_gt_frame."""
+        return np.asarray(poses)

@@ -171,3 +171,7 @@ class KittiDataset:
     def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
         """Velodyne-frame poses (N,4,4) -> left-camera frame, Tr @ T @ inv(Tr), as in poses/SS.txt."""
         return self.Tr @ np.asarray(poses) @ self.Tr_inv
+
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        """Left-camera poses (N,4,4), as in poses/SS.txt -> Velodyne frame, inv(Tr) @ T @ Tr."""
+        return self.Tr_inv @ np.asarray(poses) @ self.Tr

@@ -128,3 +128,7 @@ class NcltDataset:
     def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
         """z-up sensor poses (N,4,4) -> NCLT body frame in the NED world, as in the csv (F @ T @ F)."""
         return _FLIP @ np.asarray(poses) @ _FLIP
+
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        """NCLT body-frame poses (N,4,4), as in the csv -> z-up sensor poses (F @ T @ F, F its own inverse)."""
+        return _FLIP @ np.asarray(poses) @ _FLIP

@@ -21,6 +21,17 @@ from slam.errors import DataError
 KITTI_COLUMNS, TUM_COLUMNS = 12, 8
 
 
+def _is_data(fields: list[str]) -> bool:
+    """Whether a split line holds a pose (not blank, not a '#' comment)."""
+    return bool(fields) and not fields[0].startswith("#")
+
+
+def pose_line_numbers(path: str | Path) -> list[int]:
+    """1-based line number of each pose of a file read by read_poses (for error messages)."""
+    with Path(path).open() as f:
+        return [n for n, line in enumerate(f, start=1) if _is_data(line.replace(",", " ").split())]
+
+
 def _parse_rows(path: Path, widths: tuple[int, ...]) -> np.ndarray:
     """(N,C) float rows of a whitespace-separated file, C one of `widths` (fixed by the first line)."""
     if not path.is_file():
@@ -30,7 +41,7 @@ def _parse_rows(path: Path, widths: tuple[int, ...]) -> np.ndarray:
     with path.open() as f:
         for lineno, line in enumerate(f, start=1):
             fields = line.replace(",", " ").split()
-            if not fields or fields[0].startswith("#"):
+            if not _is_data(fields):
                 continue
             if ncols is None and len(fields) in widths:
                 ncols = len(fields)

@@ -3,16 +3,18 @@
 DATA is a ROS 1 .bag, a folder of split ROS 1 .bag files, or a ROS 2 bag folder (or a file in
 it). Points are in the cloud's header frame (the sensor), metres. Frame.stamp and stamps() are the
 header stamps in seconds (the bag record time when a header stamp is zero). No ground truth.
+`read_bag_odometry` reads an odometry topic (Odometry, pose or tf messages) of the same bag.
 """
 from __future__ import annotations
 
 import logging
 import struct
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
+from slam import geometry
 from slam.datasets.base import Frame, check_points, checked_index, normalise_times
 from slam.errors import BadScanError, DataError, DependencyError
 
@@ -80,26 +82,31 @@ def _bag_paths(path: Path) -> list[Path]:
     return split or [path]
 
 
+def open_bag(path: Path) -> Any:
+    """An opened rosbags AnyReader over a ROS 1 .bag, a folder of split .bag files or a ROS 2 bag."""
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError as exc:
+        raise DependencyError("reading bags needs rosbags: pip install rosbags") from exc
+    paths = _bag_paths(path)
+    try:
+        # The default typestore only serves old ROS 2 bags that lack embedded definitions.
+        reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        reader.open()
+    except Exception as exc:  # rosbags raises several types for unreadable bags
+        raise DataError(path, f"cannot open bag ({exc})") from exc
+    return reader
+
+
 class RosbagDataset:
     """PointCloud2 messages of one topic, indexed at construction for random access."""
 
     def __init__(self, data_dir: str | Path, topic: str | None = None):
-        try:
-            from rosbags.highlevel import AnyReader
-        except ImportError as exc:
-            raise DependencyError("reading bags needs rosbags: pip install rosbags") from exc
         self.path = Path(data_dir)
         self.name = self.path.stem
         self.gt_poses: np.ndarray | None = None
-        self._reader: Any = None
-        try:
-            from rosbags.typesys import Stores, get_typestore
-
-            # The default typestore only serves old ROS 2 bags that lack embedded definitions.
-            self._reader = AnyReader(_bag_paths(self.path), default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-            self._reader.open()
-        except Exception as exc:  # rosbags raises several types for unreadable bags
-            raise DataError(self.path, f"cannot open bag ({exc})") from exc
+        self._reader: Any = open_bag(self.path)
         self.topic = self._choose_topic(topic)
         self._connections = [c for c in self._reader.connections if c.topic == self.topic]
         # (record time ns, header stamp ns, rank among messages recorded at the same time)
@@ -146,6 +153,10 @@ class RosbagDataset:
         """Identity: bags carry no ground truth of their own."""
         return np.asarray(poses)
 
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        """Identity, the inverse of to_gt_frame."""
+        return np.asarray(poses)
+
     def close(self) -> None:
         """Close the bag files."""
         if getattr(self, "_reader", None) is not None and self._reader.stack is not None:
@@ -153,3 +164,124 @@ class RosbagDataset:
 
     def __del__(self) -> None:
         self.close()
+
+
+# --- Odometry topics of the same bag ---------------------------------------------------------
+
+ODOMETRY, TFMESSAGE = "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage"
+POSE_STAMPED, POSE_COV = "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped"
+ODOMETRY_TYPES = (ODOMETRY, POSE_COV, POSE_STAMPED, TFMESSAGE)
+_ROS_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # ROS x y z rx ry rz -> GTSAM rx ry rz x y z
+
+
+def ros_covariance(values: Any) -> np.ndarray | None:
+    """(6,6) covariance in GTSAM order (rotation rad first, then translation m) of a ROS pose
+    covariance (36 floats, row-major, order x y z rx ry rz); None when ROS marks it unknown
+    (all zeros, or -1 first) or it is not finite."""
+    C = np.asarray(values, dtype=np.float64).reshape(6, 6)
+    if not np.isfinite(C).all() or not C.any() or C[0, 0] < 0:
+        return None
+    return C[np.ix_(_ROS_TO_GTSAM, _ROS_TO_GTSAM)]
+
+
+def _stamp_ns(header: Any, record_ns: int) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec) or record_ns
+
+
+def _pose(position: Any, orientation: Any) -> np.ndarray | None:
+    v = np.array([position.x, position.y, position.z, orientation.x, orientation.y, orientation.z, orientation.w])
+    norm = np.linalg.norm(v[3:])
+    if not np.isfinite(v).all() or norm < 1e-6:
+        return None
+    return geometry.from_xyz_quat(np.r_[v[:3], v[3:] / norm])
+
+
+def _samples(msg: Any, msgtype: str, record_ns: int) -> Iterator[tuple]:
+    """(child frame or None, parent frame, stamp ns, pose (4,4) or None, covariance or None) per pose."""
+    if msgtype == TFMESSAGE:
+        for tf in msg.transforms:
+            pose = _pose(tf.transform.translation, tf.transform.rotation)
+            yield tf.child_frame_id, tf.header.frame_id, _stamp_ns(tf.header, record_ns), pose, None
+    elif msgtype == POSE_STAMPED:
+        pose = _pose(msg.pose.position, msg.pose.orientation)
+        yield None, msg.header.frame_id, _stamp_ns(msg.header, record_ns), pose, None
+    else:
+        child = msg.child_frame_id if msgtype == ODOMETRY else None
+        p = msg.pose.pose
+        yield (child, msg.header.frame_id, _stamp_ns(msg.header, record_ns), _pose(p.position, p.orientation),
+               ros_covariance(msg.pose.covariance))
+
+
+def _odometry_type(reader: Any, path: Path, topic: str) -> str:
+    types = {t: info.msgtype for t, info in reader.topics.items()}
+    listing = ", ".join(f"{t} ({types[t]})" for t in sorted(types) if types[t] in ODOMETRY_TYPES) or "none"
+    if topic not in types:
+        raise DataError(path, f"no topic {topic!r}; odometry topics: {listing}")
+    if types[topic] not in ODOMETRY_TYPES:
+        raise DataError(path, f"topic {topic} is {types[topic]}, not one of {', '.join(ODOMETRY_TYPES)}; "
+                        f"odometry topics: {listing}")
+    return types[topic]
+
+
+def read_bag_odometry(bag_path: str | Path, topic: str,
+                      child_frame: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """((M,) stamps s, (M,4,4) poses, (M,6,6) covariances or None) of an odometry topic of a bag.
+
+    topic: nav_msgs/msg/Odometry or geometry_msgs/msg/PoseWithCovarianceStamped / PoseStamped (the
+    body frame in header.frame_id), or tf2_msgs/msg/TFMessage (/tf), where child_frame is required
+    and the transforms parent -> child_frame are taken. For Odometry, child_frame (optional) keeps
+    the messages with that child_frame_id. Stamps are header stamps (record time when zero) and
+    must increase; an exact repeat of the previous sample is dropped with a warning. Covariances:
+    pose.covariance in GTSAM order, not rotated into another frame; None unless every pose has one.
+    """
+    path = Path(bag_path)
+    reader = open_bag(path)
+    try:
+        msgtype = _odometry_type(reader, path, topic)
+        if child_frame is not None and msgtype not in (ODOMETRY, TFMESSAGE):
+            log.warning("%s: %s messages carry no child frame; ignoring child_frame %r", path, msgtype, child_frame)
+        by_child = msgtype == TFMESSAGE or (msgtype == ODOMETRY and child_frame is not None)
+        rows, children, parents = [], set(), set()
+        for conn, record_ns, raw in reader.messages(connections=[c for c in reader.connections if c.topic == topic]):
+            msg = reader.deserialize(raw, conn.msgtype)
+            for child, parent, stamp_ns, pose, cov in _samples(msg, msgtype, record_ns):
+                children.add(child)
+                if not by_child or child == child_frame:
+                    rows.append((stamp_ns, pose, cov))
+                    parents.add(parent)
+    finally:
+        reader.close()
+    seen = ", ".join(sorted(c for c in children if c)) or "none"
+    if by_child and not rows:
+        need = "a tf topic needs child_frame (the sensor or body frame)" if child_frame is None else \
+            f"no pose with child frame {child_frame!r}"
+        raise DataError(path, f"topic {topic}: {need}; child frames seen: {seen}")
+    if not rows:
+        raise DataError(path, f"topic {topic} has no messages")
+    if len(parents) > 1:
+        raise DataError(path, f"topic {topic}: poses in several parent frames ({', '.join(sorted(parents))})")
+    return _odometry_arrays(path, topic, rows)
+
+
+def _odometry_arrays(path: Path, topic: str, rows: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    bad = next((i for i, r in enumerate(rows) if r[1] is None), None)
+    if bad is not None:
+        raise DataError(path, f"topic {topic}: pose {bad + 1} has a zero or non-finite quaternion or position")
+    stamps = np.array([r[0] for r in rows], dtype=np.int64)
+    poses = np.stack([r[1] for r in rows])
+    same = (np.diff(stamps) == 0) & np.all(np.abs(poses[1:] - poses[:-1]) < 1e-12, axis=(1, 2))
+    number = np.flatnonzero(np.r_[True, ~same])  # 0-based sample numbers kept, for messages
+    if same.any():
+        log.warning("%s: topic %s: dropped %d exact repeats of the previous pose", path, topic, same.sum())
+    stamps, poses = stamps[number], poses[number]
+    back = np.flatnonzero(np.diff(stamps) <= 0)
+    if back.size:
+        i = back[0] + 1
+        raise DataError(path, f"topic {topic}: pose {number[i] + 1} at {stamps[i] / 1e9:.9f} s is not after "
+                        f"pose {number[i - 1] + 1} at {stamps[i - 1] / 1e9:.9f} s; odometry must move forward in time")
+    covs = [rows[k][2] for k in number]
+    known = sum(c is not None for c in covs)
+    if 0 < known < len(covs):
+        log.warning("%s: topic %s: %d of %d poses lack a covariance; ignoring covariances", path, topic,
+                    len(covs) - known, len(covs))
+    return stamps / 1e9, poses, np.stack(covs) if known == len(covs) else None
