@@ -161,13 +161,45 @@ def relocalize(session: Path = typer.Argument(..., help="a session folder saved 
 def simulate(output: Path = typer.Argument(..., help="folder to write the KITTI-layout world into"),
              seed: int = typer.Option(0, help="world seed (same seed, same bytes)"),
              scans: Optional[int] = typer.Option(None, help="number of scans (default: the full route)"),
-             traffic: int = typer.Option(0, help="moving cars on the route (half oncoming, half ahead)")) -> None:
-    """Write a synthetic town sequence (64-beam scans, labels, ground truth) in the KITTI layout."""
+             traffic: int = typer.Option(0, help="moving cars on the route (half oncoming, half ahead)"),
+             along: Optional[Path] = typer.Option(
+                 None, "--along", help="lay the world along this KITTI pose file (left-camera frame, e.g. a "
+                                       "ground truth) and drive it, instead of the town and its route"),
+             calib: Optional[Path] = typer.Option(
+                 None, "--calib", help="with --along: a KITTI calib.txt (its Tr: line) or a table of lines "
+                                       "'SEQ 12 numbers' (Tr, Velodyne -> left camera)"),
+             calib_sequence: Optional[str] = typer.Option(
+                 None, "--calib-sequence", help="the line of a Tr table to use (default: the pose file's name, "
+                                                "e.g. 08 for 08.txt)")) -> None:
+    """Write a synthetic sequence (64-beam scans, labels, ground truth) in the KITTI layout: the town and
+    its route, or a world laid along given poses (--along)."""
     from slam.simulation import SimParams
     from slam.simulation import simulate as run_simulation
 
-    seq = _simulate_with_bar(run_simulation, output, seed, scans, SimParams(traffic_cars=traffic))
+    if along is not None:
+        seq = _simulate_along(output, seed, scans, traffic, along, calib, calib_sequence)
+    else:
+        seq = _simulate_with_bar(run_simulation, output, seed, scans, SimParams(traffic_cars=traffic))
     typer.echo(f"wrote {seq}  (run it: pse-slam run {output} --sequence 00)")
+
+
+def _simulate_along(output: Path, seed: int, scans: Optional[int], traffic: int, poses_file: Path,
+                    calib: Optional[Path], calib_sequence: Optional[str]) -> Path:
+    from slam.datasets.poses_io import read_kitti_poses
+    from slam.errors import ConfigError
+    from slam.simulation.along import read_tr, simulate_along
+
+    if calib is None:
+        raise ConfigError("--along needs --calib (Tr, Velodyne -> camera, of the poses' sequence)")
+    if traffic:
+        raise ConfigError("--traffic is not available with --along")
+    poses = read_kitti_poses(poses_file)
+    tr = read_tr(calib, calib_sequence or poses_file.stem)
+
+    def run(out: Path, seed: int, num_scans: Optional[int], params, progress) -> Path:
+        return simulate_along(out, poses, tr, seed, params=params, num_scans=num_scans, progress=progress)
+
+    return _simulate_with_bar(run, output, seed, scans)
 
 
 def _simulate_with_bar(run_simulation, output: Path, seed: int, scans: Optional[int], params=None) -> Path:
@@ -448,3 +480,33 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
     if history:
         typer.echo(f"best validation: {trainer.best:.3f}; weights: {out / 'best.pt'}"
                    + (f" -> {weights_out}" if weights_out else ""))
+
+
+@bench_app.command("session")
+@user_errors
+def bench_session(output: Path = typer.Option(Path("results/bench_session"), "--output", "-o"),
+                  seed: int = typer.Option(1, help="world seed"),
+                  scans: Optional[int] = typer.Option(None, help="scans of the drive (default: the full route)"),
+                  progress: bool = typer.Option(True)) -> None:
+    """A second session joined to a saved first one, against a single run over both (ATE)."""
+    import json
+
+    from slam.bench_sessions import bench_join
+
+    typer.echo(json.dumps(bench_join(output, seed, scans, progress=progress), indent=2))
+
+
+@bench_app.command("relocalize")
+@user_errors
+def bench_relocalize_cmd(output: Path = typer.Option(Path("results/bench_relocalize"), "--output", "-o"),
+                         seed: int = typer.Option(1, help="world seed"),
+                         queries: int = typer.Option(100, help="query scans near the mapped route"),
+                         unmapped: int = typer.Option(40, help="query scans in unmapped places (each kind)"),
+                         progress: bool = typer.Option(True)) -> None:
+    """Relocalization of single scans within 5 m of a mapped route at any heading, and "lost" elsewhere."""
+    import json
+
+    from slam.bench_sessions import bench_relocalize
+
+    typer.echo(json.dumps(bench_relocalize(output, seed, queries=queries, unmapped_queries=unmapped,
+                                           progress=progress), indent=2))

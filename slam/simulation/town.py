@@ -1,7 +1,7 @@
 """What stands on the ground: buildings and yards on the lots, street furniture, trees and parked-car slots."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -12,7 +12,13 @@ if TYPE_CHECKING:
     from slam.simulation import SimParams
 
 
-def _add_tree(b: MeshBuilder, terrain: Terrain, rng: np.random.Generator, x: float, y: float) -> None:
+class HeightField(Protocol):
+    """Ground height z (m) at world (x, y) (m): the town's Terrain, or the ground of a world along a trajectory."""
+
+    def height(self, x, y): ...
+
+
+def add_tree(b: MeshBuilder, terrain: HeightField, rng: np.random.Generator, x: float, y: float) -> None:
     """A trunk (71) with an ellipsoid crown (70) whose base sits on the terrain at (x, y)."""
     z = float(terrain.height(x, y))
     trunk, r = rng.uniform(1.8, 3.5), rng.uniform(0.12, 0.3)
@@ -37,28 +43,26 @@ def add_buildings(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimPara
                 while a1 - cut > 6.0:
                     w = rng.uniform(p.lot_min_m, p.lot_max_m)
                     w = a1 - cut if a1 - cut - w < 6.0 else w
-                    _Lot(b, terrain, p, rng, (cut, cut + w), (b0, b1), side, along_x).fill()
+                    _GridLot(b, terrain, p, rng, (cut, cut + w), (b0, b1), side, along_x).fill()
                     cut += w
 
 
-class _Lot:
-    """One lot: `a` runs along the street, `d` is depth from the front line into the block (metres)."""
+class Lot:
+    """One lot: `a` runs along the street over [a0, a1], `d` is depth from the front line (0) to `half`
+    (metres). A subclass places it in the world with xy (lot -> world coordinates) and put (a box)."""
 
-    def __init__(self, b: MeshBuilder, terrain: Terrain, p: SimParams, rng: np.random.Generator,
-                 a_span: tuple[float, float], b_span: tuple[float, float], side: int, along_x: bool):
-        self.b, self.terrain, self.p, self.rng, self.along_x = b, terrain, p, rng, along_x
+    def __init__(self, b: MeshBuilder, terrain: HeightField, p: SimParams, rng: np.random.Generator,
+                 a_span: tuple[float, float], half: float):
+        self.b, self.terrain, self.p, self.rng = b, terrain, p, rng
         self.a0, self.a1 = a_span
-        self.front, self.sign = (b_span[0], 1.0) if side == 0 else (b_span[1], -1.0)
-        self.half = (b_span[1] - b_span[0]) / 2
+        self.half = half
 
     def xy(self, a: float, d: float) -> tuple[float, float]:
-        bb = self.front + self.sign * d
-        return (a, bb) if self.along_x else (bb, a)
+        raise NotImplementedError
 
     def put(self, a: float, d: float, z: float, sa: float, sd: float, h: float, label: int) -> None:
         """Box centred at (a, d) with extent sa along the street, sd in depth, height h from z."""
-        size = (sa, sd, h) if self.along_x else (sd, sa, h)
-        self.b.add("box", (*self.xy(a, d), z), size, label)
+        raise NotImplementedError
 
     def fill(self) -> None:
         if self.rng.random() < self.p.building_probability and self.half > 7.0:
@@ -94,8 +98,8 @@ class _Lot:
         rng, width = self.rng, self.a1 - self.a0
         ac, z = (self.a0 + self.a1) / 2, float(self.terrain.height(*self.xy((self.a0 + self.a1) / 2, 1.0)))
         for _ in range(rng.integers(0, 4)):
-            _add_tree(self.b, self.terrain, rng, *self.xy(rng.uniform(self.a0 + 1, self.a1 - 1),
-                                                          rng.uniform(2.0, max(self.half - 2.0, 2.5))))
+            add_tree(self.b, self.terrain, rng, *self.xy(rng.uniform(self.a0 + 1, self.a1 - 1),
+                                                         rng.uniform(2.0, max(self.half - 2.0, 2.5))))
         r = rng.random()
         if r < 0.6:
             self.put(ac, rng.uniform(0.2, 0.8), z - 0.2, width - 0.4, 0.05, rng.uniform(1.0, 2.0), FENCE)
@@ -103,6 +107,46 @@ class _Lot:
             self.put(ac, 0.8, z - 0.2, width - 0.6, 0.8, rng.uniform(0.9, 1.6), VEGETATION)  # hedge
         if rng.random() < 0.5:
             self.put(self.a0 + 0.1, self.half / 2, z - 0.2, 0.05, self.half - 1.0, rng.uniform(1.0, 2.0), FENCE)
+
+
+class _GridLot(Lot):
+    """A lot of the town: streets axis-aligned, depth up to half the block."""
+
+    def __init__(self, b: MeshBuilder, terrain: Terrain, p: SimParams, rng: np.random.Generator,
+                 a_span: tuple[float, float], b_span: tuple[float, float], side: int, along_x: bool):
+        super().__init__(b, terrain, p, rng, a_span, (b_span[1] - b_span[0]) / 2)
+        self.along_x = along_x
+        self.front, self.sign = (b_span[0], 1.0) if side == 0 else (b_span[1], -1.0)
+
+    def xy(self, a: float, d: float) -> tuple[float, float]:
+        bb = self.front + self.sign * d
+        return (a, bb) if self.along_x else (bb, a)
+
+    def put(self, a: float, d: float, z: float, sa: float, sd: float, h: float, label: int) -> None:
+        size = (sa, sd, h) if self.along_x else (sd, sa, h)
+        self.b.add("box", (*self.xy(a, d), z), size, label)
+
+
+def add_street_light(b: MeshBuilder, rng: np.random.Generator, base: tuple[float, float, float],
+                     arm_xy: tuple[float, float], arm_yaw: float) -> None:
+    """A lamp post (80) standing at base (x, y, ground z) with its arm (80) over arm_xy, turned by arm_yaw (rad)."""
+    h = rng.uniform(6.0, 9.0)
+    b.add("cylinder", base, (0.12, 0.12, h), POLE)
+    b.add("box", (*arm_xy, base[2] + h - 0.2), (1.6, 0.15, 0.15), POLE, arm_yaw)
+
+
+def add_sign(b: MeshBuilder, rng: np.random.Generator, base: tuple[float, float, float], yaw: float) -> None:
+    """A sign post (80) at base (x, y, ground z) with its plate (81) facing along yaw (rad)."""
+    x, y, z = base
+    b.add("cylinder", (x, y, z), (0.04, 0.04, 2.8), POLE)
+    b.add("box", (x, y, z + 2.1), (0.04, rng.uniform(0.5, 0.9), 0.7), SIGN, yaw)
+
+
+def draw_parked_car(rng: np.random.Generator, heading: float) -> tuple[float, float, float]:
+    """(length m, width m, yaw rad) of a car parked along a street of `heading` (rad): either way round, a
+    little askew."""
+    length, width = rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.95)
+    return length, width, heading + np.pi * (rng.random() < 0.5) + rng.normal(0, 0.03)
 
 
 def _street_sides(grid: StreetGrid):
@@ -128,26 +172,20 @@ def add_street_furniture(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: 
 
         a = rng.uniform(2.0, p.pole_spacing_m)
         while a < length - 2.0:
-            x, y, z = at(a, rh + 0.4)
-            h = rng.uniform(6.0, 9.0)
-            b.add("cylinder", (x, y, z), (0.12, 0.12, h), POLE)
-            b.add("box", at(a, rh - 0.4)[:2] + (z + h - 0.2,), (1.6, 0.15, 0.15), POLE, np.arctan2(n[1], n[0]))
+            add_street_light(b, rng, at(a, rh + 0.4), at(a, rh - 0.4)[:2], np.arctan2(n[1], n[0]))
             a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
         for a in (1.0, length - 1.0):
             if rng.random() < p.sign_probability:
-                x, y, z = at(a, rh + 0.3)
-                b.add("cylinder", (x, y, z), (0.04, 0.04, 2.8), POLE)
-                b.add("box", (x, y, z + 2.1), (0.04, rng.uniform(0.5, 0.9), 0.7), SIGN, np.arctan2(u[1], u[0]))
+                add_sign(b, rng, at(a, rh + 0.3), np.arctan2(u[1], u[0]))
         if rng.random() < p.street_tree_probability:
             a = rng.uniform(3.0, 8.0)
             while a < length - 3.0:
-                _add_tree(b, terrain, rng, *at(a, rh + 0.65 * grid.sidewalk)[:2])
+                add_tree(b, terrain, rng, *at(a, rh + 0.65 * grid.sidewalk)[:2])
                 a += rng.uniform(7.0, 14.0)
         if rng.random() < p.parking_side_probability:
             a = rng.uniform(6.0, 10.0)
             while a < length - 6.0:
-                car_len, car_w = rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.95)
-                yaw = np.arctan2(u[1], u[0]) + np.pi * (rng.random() < 0.5) + rng.normal(0, 0.03)
+                car_len, car_w, yaw = draw_parked_car(rng, np.arctan2(u[1], u[0]))
                 slots.append((*at(a + car_len / 2, rh - 1.1), yaw, car_len, car_w))
                 a += car_len + rng.uniform(0.8, 2.5)
     _add_margin_trees(b, grid, terrain, p, rng)
@@ -163,4 +201,4 @@ def _add_margin_trees(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: Sim
         y = rng.uniform(grid.ys[0] - m, grid.ys[-1] + m)
         inside = grid.xs[0] < x < grid.xs[-1] and grid.ys[0] < y < grid.ys[-1]
         if not inside and min(street_dist(x, grid.xs), street_dist(y, grid.ys)) > keep_off:
-            _add_tree(b, terrain, rng, x, y)
+            add_tree(b, terrain, rng, x, y)

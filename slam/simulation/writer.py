@@ -2,10 +2,10 @@
 
 OUT/sequences/00/velodyne/NNNNNN.bin   float32 x y z intensity, sensor (Velodyne) frame, metres
 OUT/sequences/00/labels/NNNNNN.label   uint32: class id (lower 16 bits) | instance id << 16
-OUT/sequences/00/calib.txt             P0..P3 and Tr (Velodyne -> left camera), KITTI 00's values
+OUT/sequences/00/calib.txt             P0..P3 and Tr (Velodyne -> left camera), KITTI 00's unless given
 OUT/sequences/00/times.txt             scan time in seconds, one line per scan
 OUT/sequences/00/world.json            seed, params, number of scans, whether complete
-OUT/poses/00.txt                       ground truth in the left-camera frame: Tr @ T_velo @ inv(Tr)
+OUT/poses/00.txt                       ground truth in the left-camera frame: Tr @ T_velo @ inv(Tr), or as given
 """
 from __future__ import annotations
 
@@ -36,18 +36,18 @@ _P = {"P0": (0.0, 0.0, 0.0), "P1": (-3.861448e02, 0.0, 0.0),
       "P2": (4.538225e01, -1.130887e-01, 3.779761e-03), "P3": (-3.372877e02, 2.369057e00, 4.915215e-03)}
 
 
-def velo_to_cam_poses(poses: np.ndarray) -> np.ndarray:
+def velo_to_cam_poses(poses: np.ndarray, tr: np.ndarray = TR_VELO_TO_CAM) -> np.ndarray:
     """(N,4,4) Velodyne poses in the world -> KITTI ground truth (left camera): Tr @ T @ inv(Tr)."""
-    return geometry.change_frame(poses, geometry.inv(TR_VELO_TO_CAM))
+    return geometry.change_frame(poses, geometry.inv(tr))
 
 
-def calib_text() -> str:
-    """calib.txt content: P0..P3 (3x4, row-major) and Tr."""
+def calib_text(tr: np.ndarray = TR_VELO_TO_CAM) -> str:
+    """calib.txt content: P0..P3 (3x4, row-major, KITTI 00's) and Tr (4,4) Velodyne -> left camera."""
     lines = []
     for name, (tx, ty, tz) in _P.items():
         P = [7.188560e02, 0.0, 6.071928e02, tx, 0.0, 7.188560e02, 1.852157e02, ty, 0.0, 0.0, 1.0, tz]
         lines.append(f"{name}: " + " ".join(f"{v:.12e}" for v in P))
-    lines.append("Tr: " + " ".join(f"{v:.12e}" for v in TR_VELO_TO_CAM[:3].ravel()))
+    lines.append("Tr: " + " ".join(f"{v:.12e}" for v in np.asarray(tr)[:3].ravel()))
     return "\n".join(lines) + "\n"
 
 
@@ -59,14 +59,18 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 class KittiWriter:
-    """Writes one synthetic sequence (00) under `root`; knows whether a matching one is already there."""
+    """Writes one synthetic sequence (00) under `root`; knows whether a matching one is already there.
 
-    def __init__(self, root: Path, seed: int, params: SimParams, num_scans: int):
-        self.root, self.n = Path(root), num_scans
+    tr: (4,4) Velodyne -> left camera for calib.txt and the ground truth (default KITTI 00's); extra:
+    more manifest entries that a matching run must share (e.g. a hash of given poses)."""
+
+    def __init__(self, root: Path, seed: int, params: SimParams, num_scans: int, *,
+                 tr: np.ndarray = TR_VELO_TO_CAM, extra: dict | None = None):
+        self.root, self.n, self.tr = Path(root), num_scans, np.asarray(tr, dtype=float)
         self.sequence_dir = self.root / "sequences" / "00"
         self.velodyne, self.labels = self.sequence_dir / "velodyne", self.sequence_dir / "labels"
         self.manifest = {"generator": "slam.simulation", "format": 1, "seed": int(seed), "num_scans": num_scans,
-                         "params": params.model_dump(mode="json")}
+                         "params": params.model_dump(mode="json"), **(extra or {})}
 
     def _read_manifest(self) -> dict | None:
         try:
@@ -85,18 +89,20 @@ class KittiWriter:
         return (len(list(self.velodyne.glob("*.bin"))) == self.n and len(list(self.labels.glob("*.label"))) == self.n
                 and (self.root / "poses" / "00.txt").is_file())
 
-    def begin(self, stamps: np.ndarray, poses: np.ndarray) -> None:
+    def begin(self, stamps: np.ndarray, poses: np.ndarray, frame: str = "velodyne") -> None:
         """Write calib, times, ground truth and an incomplete world.json. Scans of a matching interrupted
-        run are kept; otherwise old scan files are removed. poses: (N,4,4) Velodyne poses in the world."""
+        run are kept; otherwise old scan files are removed. poses: (N,4,4) ground truth, Velodyne poses in
+        the world (written as Tr @ T @ inv(Tr)) or, with frame="camera", left-camera poses written as given."""
         keep = self._matches(self._read_manifest())
         for d in (self.velodyne, self.labels, self.root / "poses"):
             d.mkdir(parents=True, exist_ok=True)
         if not keep:
             for f in [*self.velodyne.glob("[0-9]*.bin"), *self.labels.glob("[0-9]*.label")]:
                 f.unlink()
-        (self.sequence_dir / "calib.txt").write_text(calib_text())
+        (self.sequence_dir / "calib.txt").write_text(calib_text(self.tr))
         (self.sequence_dir / "times.txt").write_text("".join(f"{t:.6e}\n" for t in stamps))
-        rows = geometry.to_kitti_rows(velo_to_cam_poses(poses))
+        cam = np.asarray(poses, dtype=float) if frame == "camera" else velo_to_cam_poses(poses, self.tr)
+        rows = geometry.to_kitti_rows(cam)
         (self.root / "poses" / "00.txt").write_text("".join(" ".join(f"{v:.12e}" for v in r) + "\n" for r in rows))
         self._write_manifest(complete=False)
 
