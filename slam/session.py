@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,9 +140,14 @@ def load_session(folder: str | Path) -> Session:
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays[name] = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, zipfile.BadZipFile) as e:
             raise DataError(path, f"missing or unreadable ({e})") from None
     kf, de, mp = arrays["keyframes"], arrays["descriptions"], arrays["maps"]
+    for name, need in (("keyframes", ("ids", "scans", "stamps", "T_map")), ("descriptions", ("vectors", "keys", "extras")),
+                       ("maps", ("points", "labels", "labelled", "offsets")), ("trajectory", ("poses", "stamps"))):
+        missing = [k for k in need if k not in arrays[name]]
+        if missing:
+            raise DataError(folder / f"{name}.npz", f"lacks {', '.join(missing)}")
     n = len(kf["ids"])
     if not (len(de["vectors"]) == n == len(mp["offsets"]) - 1 == meta.get("num_keyframes")):
         raise DataError(folder, f"inconsistent session: {n} keyframes, {len(de['vectors'])} descriptions, "
