@@ -131,8 +131,11 @@ def bench_relocalize(output: Path, seed: int = 1, scans: int | None = None, map_
             scan = w.lidar.scan(scene, lambda t, T=T: np.repeat(T[None], len(t), axis=0), 0.0, rng)
             r = relocalizer.locate(scan.points.astype(np.float64), scan.labels)
             row = {"group": name, "found": r.found}
+            truth = geometry.inv(T_world_map) @ T
+            if w is world:  # how near the retrieved keyframes came: retrieval or verification failed?
+                where = relocalizer.session.T_map[[k for k, _, _ in r.tried], :3, 3]
+                row["nearest_candidate_m"] = float(np.min(np.linalg.norm(where - truth[:3, 3], axis=1))) if len(where) else None
             if r.found:
-                truth = geometry.inv(T_world_map) @ T
                 row["error_m"], row["error_deg"] = geometry.pose_error(truth, r.T_map_scan) if w is world else (None, None)
             rows.append(row)
             bar.update()

@@ -143,6 +143,8 @@ class VerificationConfig(Section):
     max_correspondence_distance: float = Field(1.0, gt=0, description="final GICP correspondence gate (m)")
     coarse_correspondence_distances: tuple[float, ...] = Field(
         (5.0, 2.5), description="point-to-plane stages before GICP, to pull in drifted guesses (m)")
+    coarse_min_inlier_fraction: float = Field(0.2, ge=0, le=1, description="skip a guess from which fewer query "
+                                              "points than this lie within the first ICP gate of the match map (no overlap)")
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
     coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
     num_threads: int = Field(2, ge=1)

@@ -67,6 +67,9 @@ class Registration:
         (all of 30 synthetic 1-2 m / 8-20 deg offsets converge, against 18 for GICP).
     num_neighbors: neighbours for covariance / normal estimation.
     max_iterations: per stage. num_threads: small_gicp threads.
+    coarse_min_inlier_fraction: skip a guess from which fewer source points than this fraction lie
+        within the first stage's gate of the target (the maps do not overlap there: ICP could only
+        fail, slowly); the output then has converged False and no inliers.
     """
 
     def __init__(
@@ -79,6 +82,7 @@ class Registration:
         num_neighbors: int = 20,
         max_iterations: int = 30,
         num_threads: int = 2,
+        coarse_min_inlier_fraction: float = 0.2,
     ):
         for kind in (registration_type, coarse_registration_type):
             if kind not in REGISTRATION_TYPES:
@@ -93,6 +97,7 @@ class Registration:
         self.num_neighbors = num_neighbors
         self.max_iterations = max_iterations
         self.num_threads = num_threads
+        self.coarse_min_inlier_fraction = coarse_min_inlier_fraction
 
     def prepare(self, points: np.ndarray) -> PreparedCloud:
         """Downsample (N,3) points (metres) and estimate covariances; build the KD-tree."""
@@ -110,6 +115,11 @@ class Registration:
         import small_gicp
 
         T = np.asarray(T_init, dtype=np.float64)
+        first_gate = (self.coarse_correspondence_distances or (self.max_correspondence_distance,))[0]
+        near = self._near_fraction(source, target, T, first_gate)
+        if near < self.coarse_min_inlier_fraction:
+            logger.debug("registration: %.0f%% of the source within %.1f m of the target, no overlap", 100 * near, first_gate)
+            return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"))
         result = None
         stages = [(gate, self.coarse_registration_type) for gate in self.coarse_correspondence_distances]
         for gate, kind in (*stages, (self.max_correspondence_distance, self.registration_type)):
@@ -124,6 +134,16 @@ class Registration:
             T=T.copy(), converged=bool(result.converged), H=np.asarray(result.H).copy(),
             num_inliers=int(result.num_inliers), error=float(result.error),
         )
+
+    def _near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, gate: float,
+                       samples: int = 2000) -> float:
+        """Fraction of (a strided subset of) source points within `gate` m of the target at T."""
+        pts = source.points[:: max(1, len(source) // samples)]
+        if len(pts) == 0 or len(target) == 0:
+            return 0.0
+        moved = pts @ T[:3, :3].T + T[:3, 3]
+        _, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
+        return float(np.mean(np.asarray(sq) <= gate * gate))
 
     def align(self, source_points: np.ndarray, target_points: np.ndarray, T_init: np.ndarray) -> RegistrationOutput:
         """Pose of the source (query) cloud in the target (match) frame; (N,3) and (M,3) points in metres."""
