@@ -134,6 +134,9 @@ class LoopClosureConfig(Section):
     max_descriptor_distance: float | None = Field(
         None, gt=0, description="candidates farther are not verified; default: the descriptor's own "
                                 "(scan-context 0.5, pse-match 0.8)")
+    max_drift_m: float = Field(10.0, ge=0, description="candidates farther apart in the graph than this ...")
+    max_drift_fraction: float = Field(0.1, ge=0, description="... plus this fraction of the path driven between "
+                                      "them are not verified: no odometry drifts that far")
     exclusion_seconds: float = Field(30.0, ge=0, description="only entries older than this are searched")
     exclusion_keyframes: int = Field(50, ge=0, description="... and not within this many recent keyframes")
 
@@ -186,7 +189,7 @@ class SessionConfig(Section):
 
 class RelocalizationConfig(Section):
     num_candidates: int = Field(10, ge=1, description="keyframes of the saved map verified per query scan")
-    yaw_steps: int = Field(2, ge=1, description="ICP starts per candidate: the descriptor yaw, plus turns of 360/this")
+    yaw_steps: int = Field(4, ge=1, description="ICP starts per candidate: the descriptor yaw, plus turns of 360/this")
 
 
 class OutputConfig(Section):

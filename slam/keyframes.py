@@ -14,6 +14,7 @@ class Keyframe:
     """id: keyframe number; scan: input scan index; T_odom: (4,4) odometry pose (sensor frame).
 
     local_map: dense map in this keyframe's sensor frame (None until built); stamp: seconds.
+    travelled: odometry path length (m) from the start of the run to this keyframe.
     """
 
     id: int
@@ -21,6 +22,7 @@ class Keyframe:
     stamp: float
     T_odom: np.ndarray
     local_map: LocalMap | None = field(default=None, repr=False)
+    travelled: float = 0.0
 
 
 class KeyframeSelector:

@@ -64,6 +64,7 @@ class LoopCloser:
         self.keyframes: list[Keyframe] = []  # position = keyframe id (a saved map's come first)
         self.queries: list[RetrievalRecord] = []
         self.first_id = 0  # ids below are a saved map's keyframes
+        self.implausible = 0  # candidates skipped: farther in the graph than the odometry can drift
 
     def add_map(self, session) -> None:
         """Make a saved session's keyframes (slam.session.Session) searchable by every query,
@@ -94,11 +95,24 @@ class LoopCloser:
         self.index.add(kf.id, kf.stamp, description)
         self.keyframes.append(kf)
         records = []
-        for cand in candidates[: self.config.max_verifications]:
-            if cand.distance > self.max_distance:
+        for cand in candidates:
+            if cand.distance > self.max_distance or len(records) >= self.config.max_verifications:
                 break
+            if not self._plausible(kf, self.keyframes[cand.match], graph_pose, same_frame):
+                self.implausible += 1
+                continue
             records.append(self._verify(kf, cand, graph_pose, same_frame))
         return records
+
+    def _plausible(self, kf: Keyframe, match: Keyframe, graph_pose, same_frame) -> bool:
+        """Whether the graph puts the two keyframes near enough for the odometry's drift to
+        explain the gap: distance <= max_drift_m + max_drift_fraction * path length between them.
+        Always True for a saved map's keyframe before alignment (frames unknown)."""
+        if same_frame is not None and not same_frame(match.id):
+            return True
+        gap = float(np.linalg.norm(graph_pose(kf.id)[:3, 3] - graph_pose(match.id)[:3, 3]))
+        path = abs(kf.travelled - match.travelled) if match.id >= self.first_id else kf.travelled
+        return gap <= self.config.max_drift_m + self.config.max_drift_fraction * path
 
     def _verify(self, kf: Keyframe, cand: LoopCandidate, graph_pose, same_frame) -> LoopRecord:
         match = self.keyframes[cand.match]

@@ -157,7 +157,8 @@ class SlamPipeline:
 
     def _new_keyframe(self, index: int, stamp: float, T_odom: np.ndarray) -> Keyframe:
         """Add the keyframe to the graph now; its local map (and loop search) waits for later scans."""
-        kf = Keyframe(self.first_id + len(self.keyframes), index, stamp, T_odom.copy())
+        kf = Keyframe(self.first_id + len(self.keyframes), index, stamp, T_odom.copy(),
+                      travelled=self.local_map.travelled)
         self._pending.append((kf, self.local_map.travelled))
         with self.timer("graph_update"):
             if self.keyframes:

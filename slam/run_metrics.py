@@ -35,6 +35,7 @@ def run_metrics(pipeline: SlamPipeline, dataset: Dataset, poses: np.ndarray, sta
     metrics["loops"]["max_error_m"] = max((e[0] for e in errors), default=None)
     metrics["loops"]["max_error_deg"] = max((e[1] for e in errors), default=None)
     if pipeline.loop_closer is not None:
+        metrics["loops"]["skipped_implausible"] = pipeline.loop_closer.implausible
         metrics["loops"]["retrieval"] = _retrieval_pr(pipeline, gt)
     metrics["loops"]["protocol"] = LOOP_PROTOCOL
     return metrics

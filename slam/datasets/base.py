@@ -32,6 +32,7 @@ class Dataset(Protocol):
     to_gt_frame(poses): maps (N,4,4) sensor-frame poses to the frame ground truth is published in
         (the left camera for KITTI: Tr @ T @ inv(Tr)); identity for formats whose ground truth is
         the sensor itself. Writers use it so output files line up with the dataset's ground truth.
+    from_gt_frame(poses): its inverse (pose files in the ground-truth frame -> sensor frame).
     __getitem__ raises slam.errors.BadScanError for an unusable scan (the file named).
     """
 
@@ -45,6 +46,8 @@ class Dataset(Protocol):
     def stamps(self) -> np.ndarray | None: ...
 
     def to_gt_frame(self, poses: np.ndarray) -> np.ndarray: ...
+
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray: ...
 
 
 def iterate(dataset: Dataset) -> Iterator[Frame]:
