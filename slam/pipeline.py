@@ -170,7 +170,7 @@ class SlamPipeline:
                 self.graph.add_odometry(prev.id, kf.id, T_prev_kf, info)
                 self._edges.append(("odometry", prev.id, kf.id, T_prev_kf, info))
             else:
-                self.graph.add_keyframe(kf.id, self.alignment @ T_odom if self.alignment is not None else T_odom)
+                self.graph.add_keyframe(kf.id, T_odom)
         self._step_cov, self._cov_complete, self._jumped = np.zeros((6, 6)), True, False
         self.keyframes.append(kf)
         return kf

@@ -176,3 +176,18 @@ def test_run_with_odometry_file_of_wrong_length_names_the_file(world, tmp_path):
                                    "--output", str(tmp_path / "r"), "--no-progress"])
     assert res.exit_code == 1
     assert "odo.txt" in res.output and "10 poses" in res.output
+
+
+def test_candidates_farther_than_the_odometry_can_drift_are_not_verified():
+    from slam.keyframes import Keyframe
+    from slam.loop_closer import LoopCloser
+    from slam.timing import StageTimer
+
+    config = load_config(None, loop_closure={"descriptor": "fast-histogram"})
+    closer = LoopCloser(config.loop_closure, config.verification, StageTimer())
+    old, new = Keyframe(0, 0, 0.0, np.eye(4), travelled=0.0), Keyframe(1, 100, 10.0, np.eye(4), travelled=100.0)
+    poses = {0: np.eye(4)}
+    for gap, plausible in ((15.0, True), (50.0, False)):  # bound: 10 m + 10% of 100 m
+        poses[1] = geometry.make(t=[gap, 0.0, 0.0])
+        assert closer._plausible(new, old, poses.__getitem__, None) is plausible
+    assert closer._plausible(new, old, poses.__getitem__, lambda _id: False)  # frames unknown: no bound
