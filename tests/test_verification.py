@@ -124,3 +124,13 @@ def test_get_verifier_from_config_section():
 
     with pytest.raises(ConfigError, match="min_fitnes"):
         get_verifier(min_fitnes=0.5)
+
+
+def test_guesses_skip_descriptor_starts_that_repeat_the_graph():
+    from slam.geometry import make, rot_z
+
+    near = make(rot_z(0.02), [1.0, 0.0, 0.0])
+    assert [n for n, _ in initial_guesses(near, yaw=0.0)] == ["graph"]
+    far = make(rot_z(0.02), [6.0, 0.0, 0.0])
+    assert [n for n, _ in initial_guesses(far, yaw=0.0)] == ["graph", "descriptor"]
+    assert [n for n, _ in initial_guesses(near, yaw=np.pi)] == ["graph", "graph+yaw", "descriptor"]

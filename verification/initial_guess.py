@@ -17,6 +17,7 @@ def initial_guesses(
     use_graph: bool = True,
     use_descriptor: bool = True,
     same_yaw_deg: float = 10.0,
+    same_place_m: float = 2.0,
 ) -> list[tuple[str, np.ndarray]]:
     """Named (4,4) guesses of T_match_query to try in order.
 
@@ -27,7 +28,9 @@ def initial_guesses(
       "graph+yaw": the graph translation with the descriptor yaw (drifted heading, close position);
       "descriptor": rot_z(yaw), zero translation (drifted far; a reverse-direction revisit).
     "graph+yaw" is skipped when the descriptor yaw is within `same_yaw_deg` of the graph's (it
-    would repeat "graph"). Falls back to [("identity", I)] when nothing is given.
+    would repeat "graph"), and "descriptor" too when the graph also puts the two within
+    `same_place_m` (it would start ICP where "graph" did). Falls back to [("identity", I)] when
+    nothing is given.
     """
     guesses: list[tuple[str, np.ndarray]] = []
     graph = None
@@ -35,9 +38,13 @@ def initial_guesses(
         graph = np.asarray(T_graph, dtype=float)
         guesses.append(("graph", graph))
     if use_descriptor and yaw is not None and np.isfinite(yaw):
+        same_yaw = same_place = False
         if graph is not None:
             dyaw = np.angle(np.exp(1j * (yaw - np.arctan2(graph[1, 0], graph[0, 0]))))
-            if abs(np.degrees(dyaw)) > same_yaw_deg:
+            same_yaw = abs(np.degrees(dyaw)) <= same_yaw_deg
+            same_place = float(np.linalg.norm(graph[:3, 3])) < same_place_m
+            if not same_yaw:
                 guesses.append(("graph+yaw", make(rot_z(yaw), graph[:3, 3])))
-        guesses.append(("descriptor", make(rot_z(yaw))))
+        if not (same_yaw and same_place):
+            guesses.append(("descriptor", make(rot_z(yaw))))
     return guesses or [("identity", np.eye(4))]
