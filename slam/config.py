@@ -189,7 +189,9 @@ class SessionConfig(Section):
 
 class RelocalizationConfig(Section):
     num_candidates: int = Field(10, ge=1, description="keyframes of the saved map verified per query scan")
-    yaw_steps: int = Field(4, ge=1, description="ICP starts per candidate: the descriptor yaw, plus turns of 360/this")
+    yaw_steps: int = Field(8, ge=1, description="starts per candidate: the descriptor yaw, plus turns of 360/this")
+    icp_starts: int = Field(2, ge=1, description="... of which ICP runs from those putting most of the scan near "
+                                                 "the keyframe's map")
 
 
 class OutputConfig(Section):

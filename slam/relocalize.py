@@ -2,7 +2,8 @@
 
 The scan is described like a keyframe (its own scan as the local map), the session's keyframes
 nearest in descriptor space are each verified with ICP from the descriptor's yaw (and turns of
-360/yaw_steps degrees from it, for any heading), and the accepted registration with the highest
+360/yaw_steps degrees from it, for any heading; ICP runs from the `icp_starts` of those that put
+most of the scan near the keyframe's map), and the accepted registration with the highest
 fitness gives T_map_scan = T_map_keyframe @ T_keyframe_scan. No candidate passing the gates
 means lost: a scan from an unmapped place gets no pose rather than a wrong one.
 """
@@ -71,7 +72,8 @@ class Relocalizer:
             kf = self.session.keyframes[cand.match]
             yaw0 = 0.0 if cand.yaw is None else cand.yaw
             guesses = [(f"yaw{k}", make(rot_z(yaw0 + 2 * np.pi * k / steps))) for k in range(steps)]
-            result = self.verifier.verify(local_map, kf.local_map, guesses, keys=(query_key, kf.id))
+            result = self.verifier.verify(local_map, kf.local_map, guesses, keys=(query_key, kf.id),
+                                          keep_best=self.config.relocalization.icp_starts)
             best.tried.append((kf.id, cand.distance, result.reason))
             if result.accepted and result.fitness > best.fitness:
                 best = Relocalization(True, self.session.T_map[kf.id] @ result.T_match_query, kf.id, kf.scan,

@@ -116,7 +116,7 @@ class Registration:
 
         T = np.asarray(T_init, dtype=np.float64)
         first_gate = (self.coarse_correspondence_distances or (self.max_correspondence_distance,))[0]
-        near = self._near_fraction(source, target, T, first_gate)
+        near = self.near_fraction(source, target, T, first_gate)
         if near < self.coarse_min_inlier_fraction:
             logger.debug("registration: %.0f%% of the source within %.1f m of the target, no overlap", 100 * near, first_gate)
             return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"))
@@ -135,7 +135,7 @@ class Registration:
             num_inliers=int(result.num_inliers), error=float(result.error),
         )
 
-    def _near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, gate: float,
+    def near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, gate: float,
                        samples: int = 2000) -> float:
         """Fraction of (a strided subset of) source points within `gate` m of the target at T."""
         pts = source.points[:: max(1, len(source) // samples)]

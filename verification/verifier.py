@@ -91,13 +91,15 @@ class Verifier:
         return True, "accepted"
 
     def verify(self, query_map: LocalMap, match_map: LocalMap, guesses: list[tuple[str, np.ndarray]],
-               keys: tuple[int, int] | None = None) -> VerificationResult:
+               keys: tuple[int, int] | None = None, keep_best: int | None = None) -> VerificationResult:
         """Measure T_match_query (query sensor in the match sensor frame) and decide whether to trust it.
 
         Maps are in their own keyframe sensor frames; guesses are named (4,4) T_match_query
         (see `initial_guess.initial_guesses`). The result is the guess that passed every gate (else
         any), converged, with the highest fitness; metrics use the downsampled clouds.
         keys: (query id, match id) to cache the prepared clouds under (maps must not change).
+        keep_best: run ICP only from the guesses that put most of the query near the match map
+        (within the first ICP gate), this many of them (a coarse search over many starts).
         """
         src = self._prepare(query_map, None if keys is None else keys[0])
         tgt = self._prepare(match_map, None if keys is None else keys[1])
@@ -106,6 +108,10 @@ class Verifier:
         if len(src) < n_min or len(tgt) < n_min or not guesses:
             reason = f"too few points ({len(src)}, {len(tgt)} < {n_min})" if guesses else "no initial guess"
             return VerificationResult(False, np.eye(4), np.zeros((6, 6)), 0.0, float("inf"), 0.0, reason)
+        if keep_best is not None and len(guesses) > keep_best:
+            gate = (self.registration.coarse_correspondence_distances or (self.registration.max_correspondence_distance,))[0]
+            near = [self.registration.near_fraction(src, tgt, T, gate) for _, T in guesses]
+            guesses = [guesses[i] for i in np.argsort(near)[::-1][:keep_best]]
         target = self.acceptance.index_target(tgt_pts, tgt.normals)
         src_pts, src_normals = src.points, src.normals
         best = None
