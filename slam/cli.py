@@ -107,14 +107,14 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
     dataset = get_dataset(dataloader, data, sequence=sequence, topic=topic)
     if start_scan:
         dataset = Subsequence(dataset, start_scan)
-    external = _external_odometry(dataset, data, cfg, odometry, odometry_frame, odometry_topic, tf_child)
+    external = _external_odometry(dataset, data, dataloader, cfg, odometry, odometry_frame, odometry_topic, tf_child)
     saved = load_session(session) if session is not None else None
     _print_summary(run_sequence(dataset, cfg, output, progress=progress, max_scans=max_scans, odometry=external,
                                 session=saved, save_to=save_session))
 
 
-def _external_odometry(dataset, data: Path, cfg, path: Optional[Path], frame: str, topic: Optional[str],
-                       tf_child: Optional[str]):
+def _external_odometry(dataset, data: Path, dataloader: str, cfg, path: Optional[Path], frame: str,
+                       topic: Optional[str], tf_child: Optional[str]):
     """The ExternalOdometry the options ask for (a pose file or a bag topic), or None for KISS-ICP."""
     from slam.errors import ConfigError
 
@@ -130,8 +130,9 @@ def _external_odometry(dataset, data: Path, cfg, path: Optional[Path], frame: st
     limits = dict(max_gap_s=ext.max_gap_s, max_speed_mps=ext.max_speed_mps, max_rot_deg_per_s=ext.max_rot_deg_per_s)
     stamps = dataset.stamps()
     if topic is not None:
-        bag = getattr(getattr(dataset, "base", dataset), "root", data)
-        return load_bag_odometry(bag, topic, len(dataset), stamps, child_frame=tf_child, **limits)
+        if dataloader != "rosbag":
+            raise ConfigError("--odometry-topic needs the rosbag dataloader (the odometry comes from the same bag)")
+        return load_bag_odometry(data, topic, len(dataset), stamps, child_frame=tf_child, **limits)
     to_sensor = dataset.from_gt_frame if frame == "gt" else None
     return load_odometry(path, len(dataset), stamps, match=ext.match, to_sensor=to_sensor, **limits)
 

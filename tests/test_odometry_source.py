@@ -290,3 +290,24 @@ def test_bag_pose_stamped_odometry(tmp_path: Path) -> None:
     assert_poses(odo.poses, trajectory(scan_t))
     with pytest.raises(DataError, match=r"odo\.bag: topic /pose: matching bag odometry needs scan times"):
         load_bag_odometry(path, "/pose", 10, None)
+
+
+def test_cli_run_takes_odometry_from_the_bag(tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from slam.cli import app
+
+    scan_t = 100.0 + 0.1 * np.arange(12)
+    path = write_odometry_bag(tmp_path, False, scan_t, 99.95 + np.arange(0, 1.4, 1 / 15))
+    out = tmp_path / "results"
+    res = CliRunner().invoke(app, ["run", str(path), "-d", "rosbag", "--topic", "/points", "--odometry-topic", "/odom",
+                                   "--output", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["odometry"]["association"] == "timestamp" and metrics["odometry"]["scans_without_pose"] == 0
+    T = trajectory(scan_t)
+    expected = np.linalg.inv(T[0]) @ T  # the run's world is the first scan's sensor frame
+    written = np.loadtxt(out / "odometry_kitti.txt").reshape(-1, 3, 4)
+    np.testing.assert_allclose(written, expected[:, :3], atol=1e-6)
