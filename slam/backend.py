@@ -85,13 +85,16 @@ class LoopClosureBackend:
         return len(self._stamps)
 
     def add(self, stamp: float, points: np.ndarray, T_odom_sensor: np.ndarray,
-            covariance: np.ndarray | None = None, labels: np.ndarray | None = None) -> list[LoopClosure]:
+            covariance: np.ndarray | None = None, labels: np.ndarray | None = None,
+            times: np.ndarray | None = None) -> list[LoopClosure]:
         """Add one scan; returns the loops verified because of it (often none: a keyframe's loops
         are searched once the robot is half a local-map window past it).
 
         stamp: seconds, strictly increasing. points: (N,3) LiDAR frame. T_odom_sensor: (4,4).
         covariance: optional (6,6) of the step from the previous scan, rotation (rad) first.
         labels: optional (N,) SemanticKITTI ids (else the descriptor's segmenter labels the points).
+        times: optional (N,) per-point sweep times in [0,1]: the sweep is then deskewed to its middle
+        with the motion from the previous pose (T_odom_sensor is taken as the mid-sweep pose).
         Raises DataError for a stamp that does not advance, a malformed pose, or a scan with no
         usable point; a step faster than the configured limits is logged as a jump and its
         graph edge down-weighted, so loop closure can repair it.
@@ -107,9 +110,10 @@ class LoopClosureBackend:
         T = geometry.orthonormalize(T)  # float32 or accumulated round-off
         pts, keep = check_points(np.asarray(points), f"scan {index}")
         lab = None if labels is None else np.asarray(labels).reshape(-1)[keep]
+        sweep = None if times is None else np.asarray(times, dtype=float).reshape(-1)[keep]
         jump = self._is_jump(index, stamp, T)
         self._stamps.append(stamp)
-        result = self.pipeline.process_pose(index, Frame(index, pts, labels=lab), stamp, T, covariance, jump=jump)
+        result = self.pipeline.process_pose(index, Frame(index, pts, timestamps=sweep, labels=lab), stamp, T, covariance, jump=jump)
         return [LoopClosure.from_record(r) for r in result.loops]
 
     def _is_jump(self, index: int, stamp: float, T: np.ndarray) -> bool:

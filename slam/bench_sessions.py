@@ -140,7 +140,7 @@ def bench_relocalize(output: Path, seed: int = 1, scans: int | None = None, map_
             rows.append(row)
             bar.update()
     bar.close()
-    summary = {"protocol": __doc__.split("\n\n")[1].replace("\n", " "), "seed": seed, "map_scans": n_map,
+    summary = {"protocol": __doc__.split("\n\n")[2].replace("\n", " "), "seed": seed, "map_scans": n_map,
                "max_offset_m": max_offset_m, "unmapped_m": unmapped_m, "groups": {}}
     for name, *_ in groups:
         g = [r for r in rows if r["group"] == name]

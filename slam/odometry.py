@@ -23,13 +23,30 @@ class OdometryResult:
     sigma: float
 
 
+class Deskewer:
+    """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model."""
+
+    def __init__(self, num_threads: int = 0):
+        from kiss_icp.preprocess import Preprocessor
+
+        # No range cropping: the full scan is deskewed, order preserved (labels stay aligned).
+        self._pre = Preprocessor(np.inf, 0.0, True, num_threads)
+
+    def to_mid_sweep(self, points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """(N,3) points with sweep times (N,) in [0,1], moved as if all were taken at mid-sweep.
+        delta: (4,4) sensor motion over one sweep (previous pose^-1 @ this pose)."""
+        delta = geometry.orthonormalize(delta)  # Sophus rejects drifted rotations
+        at_end = self._pre.preprocess(points, timestamps, delta)  # KISS-ICP deskews to the sweep's end
+        half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
+        return geometry.transform_points(half, at_end)
+
+
 class KissOdometry:
     """Frame-to-map odometry with KISS-ICP (voxel map, adaptive threshold, optional deskew)."""
 
     def __init__(self, data: DataConfig, odometry: OdometryConfig):
         from kiss_icp.config.parser import KISSConfig
         from kiss_icp.kiss_icp import KissICP
-        from kiss_icp.preprocess import Preprocessor
 
         config = KISSConfig()
         config.data.max_range = data.max_range
@@ -43,8 +60,7 @@ class KissOdometry:
         config.registration.convergence_criterion = odometry.convergence_criterion
         config.registration.max_num_threads = odometry.max_num_threads
         self._kiss = KissICP(config)
-        # A second preprocessor without range cropping deskews the full scan, order preserved.
-        self._deskewer = Preprocessor(np.inf, 0.0, data.deskew, odometry.max_num_threads)
+        self._deskewer = Deskewer(odometry.max_num_threads)
         self._deskew = data.deskew
 
     def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
@@ -55,10 +71,7 @@ class KissOdometry:
         sensor, as KITTI's ground truth is.
         """
         if timestamps is not None and self._deskew and len(timestamps) == len(points):
-            delta = geometry.orthonormalize(self._kiss.last_delta)  # Sophus rejects drifted rotations
-            at_end = self._deskewer.preprocess(points, timestamps, delta)
-            half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
-            points = geometry.transform_points(half, at_end)
+            points = self._deskewer.to_mid_sweep(points, timestamps, self._kiss.last_delta)
         # An empty array tells KISS-ICP "no per-point times": the scan is already deskewed.
         self._kiss.register_frame(points, np.array([]))
         sigma = float(self._kiss.adaptive_threshold.get_threshold())

@@ -10,11 +10,11 @@ from slam import geometry
 from slam.config import SlamConfig
 from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
-from slam.session import Session
 from slam.local_map import get_local_map
 from slam.loop_closer import LoopCloser, LoopRecord
-from slam.odometry import KissOdometry, azimuth_timestamps
+from slam.odometry import Deskewer, KissOdometry, azimuth_timestamps
 from slam.pose_graph import PoseGraph, sigmas_to_information
+from slam.session import Session
 from slam.timing import StageTimer
 
 logger = logging.getLogger(__name__)
@@ -53,6 +53,7 @@ class SlamPipeline:
         self.azimuth_times = azimuth_times
         self.timer = StageTimer()
         self._kiss: KissOdometry | None = None  # made on the first process_scan
+        self._deskewer: Deskewer | None = None  # for external odometry, made when first needed
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.local_map = get_local_map(config.local_map)
         self.session = session
@@ -88,11 +89,14 @@ class SlamPipeline:
         return PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
                          anchor_first=anchor_first)
 
+    def _sweep_times(self, frame: Frame) -> np.ndarray | None:
+        if frame.timestamps is None and self.azimuth_times:
+            return azimuth_timestamps(frame.points)
+        return frame.timestamps
+
     def process_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
         """Register one scan (sensor frame) with KISS-ICP, update the keyframe graph, close loops."""
-        times = frame.timestamps
-        if times is None and self.azimuth_times:
-            times = azimuth_timestamps(frame.points)
+        times = self._sweep_times(frame)
         with self.timer("odometry"):
             odom = self.odometry.register(frame.points, times)
         return self._add(index, stamp, odom.T_world_scan, odom.points, frame.labels, odom.sigma)
@@ -100,8 +104,9 @@ class SlamPipeline:
     def process_pose(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray,
                      covariance: np.ndarray | None = None, jump: bool = False) -> ScanResult:
         """Add one scan at a pose from an external odometry: T_odom (4,4) is T_odom_sensor, the
-        LiDAR in the odometry's world frame. The points are used as given (deskew them in the
-        odometry). covariance: (6,6) of the step from the previous scan to this one, rotation (rad)
+        LiDAR in the odometry's world frame, at mid-sweep (as KITTI's ground truth). With per-point
+        times (or azimuth times, see __init__) and `data.deskew`, the sweep is motion-compensated
+        to its middle with the motion from the previous pose (constant velocity). covariance: (6,6) of the step from the previous scan to this one, rotation (rad)
         first, then translation (m); summed between keyframes into the edge's noise when
         `odometry.external.use_covariance`. jump: the step into this scan is not to be trusted
         (the edge across it gets sigmas times `jump_sigma_scale`, so loops can correct it)."""
@@ -114,7 +119,14 @@ class SlamPipeline:
             self._cov_complete = False
             sigma = ext.sigma_m
         self._jumped |= bool(jump)
-        return self._add(index, stamp, np.asarray(T_odom, dtype=float), frame.points, frame.labels, sigma)
+        T_odom = np.asarray(T_odom, dtype=float)
+        points, times = frame.points, self._sweep_times(frame)
+        if times is not None and self.config.data.deskew and self.odom_poses and len(times) == len(points):
+            if self._deskewer is None:
+                self._deskewer = Deskewer(self.config.odometry.max_num_threads)
+            with self.timer("deskew"):
+                points = self._deskewer.to_mid_sweep(points, times, geometry.inv(self.odom_poses[-1]) @ T_odom)
+        return self._add(index, stamp, T_odom, points, frame.labels, sigma)
 
     def _add(self, index: int, stamp: float, T_odom: np.ndarray, points: np.ndarray,
              labels: np.ndarray | None, sigma: float) -> ScanResult:
@@ -130,6 +142,7 @@ class SlamPipeline:
         while self._pending and self.local_map.ready(self._pending[0][1]):
             result.loops.extend(self._finish_keyframe(*self._pending.pop(0)))
         return result
+
     def finish(self) -> list[LoopRecord]:
         """End of the sequence: build the maps of keyframes still waiting for scans, close their loops."""
         records = []
