@@ -488,13 +488,15 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
 def bench_session(output: Path = typer.Option(Path("results/bench_session"), "--output", "-o"),
                   seed: int = typer.Option(1, help="world seed"),
                   scans: Optional[int] = typer.Option(None, help="scans of the drive (default: the full route)"),
+                  first: float = typer.Option(0.67, help="session A: this leading fraction of the drive"),
+                  second: float = typer.Option(0.33, help="session B: from this fraction to the end"),
                   progress: bool = typer.Option(True)) -> None:
     """A second session joined to a saved first one, against a single run over both (ATE)."""
     import json
 
     from slam.bench_sessions import bench_join
 
-    typer.echo(json.dumps(bench_join(output, seed, scans, progress=progress), indent=2))
+    typer.echo(json.dumps(bench_join(output, seed, scans, first, second, progress=progress), indent=2))
 
 
 @bench_app.command("relocalize")
