@@ -34,7 +34,11 @@ class Deskewer:
 
     def to_mid_sweep(self, points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) -> np.ndarray:
         """(N,3) points with sweep times (N,) in [0,1], moved as if all were taken at mid-sweep.
-        delta: (4,4) sensor motion over one sweep (previous pose^-1 @ this pose)."""
+        delta: (4,4) sensor motion over one sweep (previous pose^-1 @ this pose). Times that do
+        not vary (all one value) say nothing about the sweep: the points are returned as given
+        (KISS-ICP would normalise them to NaN and abort)."""
+        if len(timestamps) == 0 or not np.ptp(timestamps) > 0:
+            return points
         delta = geometry.orthonormalize(delta)  # Sophus rejects drifted rotations
         at_end = self._pre.preprocess(points, timestamps, delta)  # KISS-ICP deskews to the sweep's end
         half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]

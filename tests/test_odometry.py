@@ -29,3 +29,11 @@ def test_kiss_icp_on_real_kitti00(real_kitti00):
     # Each step moves forward by a plausible amount (car at ~8.6 m/s, 10 Hz).
     steps = [np.linalg.norm((geometry.inv(poses[i]) @ poses[i + 1])[:3, 3]) for i in range(5)]
     assert all(0.4 < s < 1.2 for s in steps)
+
+
+def test_deskew_leaves_a_sweep_with_constant_times_alone():
+    from slam.odometry import Deskewer
+
+    points = np.random.default_rng(0).uniform(-10, 10, (50, 3))
+    moved = Deskewer().to_mid_sweep(points, np.zeros(50), np.eye(4))  # KISS-ICP would abort on NaN times
+    np.testing.assert_array_equal(moved, points)
