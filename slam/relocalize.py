@@ -67,17 +67,18 @@ class Relocalizer:
         self._queries += 1
         query_key = -self._queries  # verifier cache: session keyframes keep theirs across queries
         steps = self.config.relocalization.yaw_steps
-        best: Relocalization = Relocalization(False, None)
+        best, tried = Relocalization(False, None), []
         for cand in self.index.query(len(self.session.keyframes), np.inf, description):
             kf = self.session.keyframes[cand.match]
             yaw0 = 0.0 if cand.yaw is None else cand.yaw
             guesses = [(f"yaw{k}", make(rot_z(yaw0 + 2 * np.pi * k / steps))) for k in range(steps)]
             result = self.verifier.verify(local_map, kf.local_map, guesses, keys=(query_key, kf.id),
                                           keep_best=self.config.relocalization.icp_starts)
-            best.tried.append((kf.id, cand.distance, result.reason))
+            tried.append((kf.id, cand.distance, result.reason))
             if result.accepted and result.fitness > best.fitness:
                 best = Relocalization(True, self.session.T_map[kf.id] @ result.T_match_query, kf.id, kf.scan,
-                                      result.fitness, result.rmse, result.overlap, best.tried)
+                                      result.fitness, result.rmse, result.overlap)
+        best.tried = tried
         return best
 
 
