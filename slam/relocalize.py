@@ -86,11 +86,10 @@ def _scan_source(data: Path, dataloader: str, sequence: str | None, topic: str |
     """(read(i) -> Frame, number of scans) of one scan file or of a dataset."""
     from slam.datasets import get_dataset
     from slam.datasets.base import Frame, check_points
-    from slam.datasets.folder import read_open3d
-    from slam.datasets.kitti import read_bin
+    from slam.datasets.folder import SUFFIXES, read_scan_file
 
-    if data.is_file() and data.suffix.lower() in (".bin", ".pcd", ".ply"):
-        raw = read_bin(data) if data.suffix.lower() == ".bin" else read_open3d(data)[0]
+    if data.is_file() and data.suffix.lower() in SUFFIXES:
+        raw = read_scan_file(data)[0]
         return (lambda _i: Frame(0, check_points(raw, str(data))[0])), 1
     dataset = get_dataset(dataloader, data, sequence=sequence, topic=topic)
     return dataset.__getitem__, len(dataset)

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slam.geometry import transform_points
+
 logger = logging.getLogger(__name__)
 
 REGISTRATION_TYPES = ("ICP", "PLANE_ICP", "GICP")
@@ -115,10 +117,10 @@ class Registration:
         import small_gicp
 
         T = np.asarray(T_init, dtype=np.float64)
-        first_gate = (self.coarse_correspondence_distances or (self.max_correspondence_distance,))[0]
-        near = self.near_fraction(source, target, T, first_gate)
+        near = self.near_fraction(source, target, T)
         if near < self.coarse_min_inlier_fraction:
-            logger.debug("registration: %.0f%% of the source within %.1f m of the target, no overlap", 100 * near, first_gate)
+            logger.debug("registration: %.0f%% of the source within %.1f m of the target, no overlap", 100 * near,
+                         self.first_gate)
             return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"))
         result = None
         stages = [(gate, self.coarse_registration_type) for gate in self.coarse_correspondence_distances]
@@ -135,15 +137,18 @@ class Registration:
             num_inliers=int(result.num_inliers), error=float(result.error),
         )
 
-    def near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, gate: float,
-                       samples: int = 2000) -> float:
-        """Fraction of (a strided subset of) source points within `gate` m of the target at T."""
+    @property
+    def first_gate(self) -> float:
+        """Correspondence gate (m) of the first stage."""
+        return (self.coarse_correspondence_distances or (self.max_correspondence_distance,))[0]
+
+    def near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, samples: int = 2000) -> float:
+        """Fraction of (a strided subset of) source points within the first stage's gate of the target at T."""
         pts = source.points[:: max(1, len(source) // samples)]
         if len(pts) == 0 or len(target) == 0:
             return 0.0
-        moved = pts @ T[:3, :3].T + T[:3, 3]
-        _, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=self.num_threads)
-        return float(np.mean(np.asarray(sq) <= gate * gate))
+        _, sq = target.tree.batch_nearest_neighbor_search(transform_points(T, pts), num_threads=self.num_threads)
+        return float(np.mean(np.asarray(sq) <= self.first_gate**2))
 
     def align(self, source_points: np.ndarray, target_points: np.ndarray, T_init: np.ndarray) -> RegistrationOutput:
         """Pose of the source (query) cloud in the target (match) frame; (N,3) and (M,3) points in metres."""

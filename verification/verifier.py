@@ -109,8 +109,7 @@ class Verifier:
             reason = f"too few points ({len(src)}, {len(tgt)} < {n_min})" if guesses else "no initial guess"
             return VerificationResult(False, np.eye(4), np.zeros((6, 6)), 0.0, float("inf"), 0.0, reason)
         if keep_best is not None and len(guesses) > keep_best:
-            gate = (self.registration.coarse_correspondence_distances or (self.registration.max_correspondence_distance,))[0]
-            near = [self.registration.near_fraction(src, tgt, T, gate) for _, T in guesses]
+            near = [self.registration.near_fraction(src, tgt, T) for _, T in guesses]
             guesses = [guesses[i] for i in np.argsort(near)[::-1][:keep_best]]
         target = self.acceptance.index_target(tgt_pts, tgt.normals)
         src_pts, src_normals = src.points, src.normals

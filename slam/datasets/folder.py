@@ -74,6 +74,13 @@ def read_open3d(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return xyz, times
 
 
+def read_scan_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """((N,3+) raw points, (N,) raw per-point times or None) of one .bin/.pcd/.ply scan."""
+    if path.suffix.lower() == ".bin":
+        return read_bin(path), None
+    return read_open3d(path)
+
+
 class FolderDataset:
     """Lazy reader of every .bin/.pcd/.ply in one folder (not recursive)."""
 
@@ -96,10 +103,7 @@ class FolderDataset:
     def __getitem__(self, index: int) -> Frame:
         index = checked_index(index, len(self))
         path = self.scan_files[index]
-        if path.suffix.lower() == ".bin":
-            raw, times = read_bin(path), None
-        else:
-            raw, times = read_open3d(path)
+        raw, times = read_scan_file(path)
         points, keep = check_points(raw, str(path))
         timestamps = None if times is None else normalise_times(times[keep])
         return Frame(index=index, points=points, timestamps=timestamps)
