@@ -513,22 +513,9 @@ def write_report(output: Path, cells: list[dict], summary: dict, setup: BenchSet
 
 
 def _heatmap(path: Path, name: str, rows: list[dict], setup: BenchSetup) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from slam.plots import plot_recall_heatmap
 
     grid = np.array([[next(r["recall@1"] for r in rows if r["shift_m"] == d and r["turn_deg"] == a)
                       for a in setup.turns_deg] for d in setup.shifts_m])
-    fig, ax = plt.subplots(figsize=(1.1 * len(setup.turns_deg) + 2.2, 0.6 * len(setup.shifts_m) + 1.8))
-    im = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", origin="lower", aspect="auto")
-    for (i, j), v in np.ndenumerate(grid):
-        ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 else "black", fontsize=9)
-    ax.set_xticks(range(len(setup.turns_deg)), [f"{a:g}" for a in setup.turns_deg])
-    ax.set_yticks(range(len(setup.shifts_m)), [f"{d:g}" for d in setup.shifts_m])
-    ax.set_xlabel("turn (deg)"), ax.set_ylabel("shift (m)")
-    ax.set_title(f"{name}: recall@1, worlds {', '.join(map(str, setup.seeds))}", fontsize=10)
-    fig.colorbar(im, ax=ax, label="recall@1")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    plot_recall_heatmap(path, grid, setup.shifts_m, setup.turns_deg,
+                        f"{name}: recall@1, worlds {', '.join(map(str, setup.seeds))}")

@@ -76,6 +76,8 @@ SEQ_OPT = typer.Option(None, "--sequence", "-s", help="KITTI sequence id, e.g. 0
 TOPIC_OPT = typer.Option(None, "--topic", help="PointCloud2 topic of a bag (default: the only one)")
 DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor: pse-match (default), scan-context, m2dp, fast-histogram")
 LOCAL_MAP_OPT = typer.Option(None, "--local-map", help="keyframe local map: dom | accumulate | scan (default: the config's)")
+VIEWER_OPT = typer.Option(False, "--viewer", help="stream the run to a live rerun viewer (rerun-sdk)")
+SAVE_RRD_OPT = typer.Option(None, "--save-rrd", help="write a rerun recording of the run here (open it: rerun FILE.rrd)")
 
 
 @app.command()
@@ -96,6 +98,9 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
         save_session: Optional[Path] = typer.Option(None, "--save-session", help="save this run (joined with --session) here"),
         start_scan: int = typer.Option(0, "--start-scan", help="skip the scans before this index"),
         max_scans: Optional[int] = typer.Option(None, "--max-scans", help="stop after this many scans"),
+        resume: bool = typer.Option(False, "--resume", help="go on with the interrupted run in --output "
+                                    "(same options): what it wrote is replayed, not recomputed"),
+        viewer: bool = VIEWER_OPT, save_rrd: Optional[Path] = SAVE_RRD_OPT,
         progress: bool = typer.Option(True, help="show a progress bar")) -> None:
     """Run full SLAM with loop closure on a sequence and write the results folder."""
     from slam.datasets import get_dataset
@@ -110,7 +115,8 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
     external = _external_odometry(dataset, data, dataloader, cfg, odometry, odometry_frame, odometry_topic, tf_child)
     saved = load_session(session) if session is not None else None
     _print_summary(run_sequence(dataset, cfg, output, progress=progress, max_scans=max_scans, odometry=external,
-                                session=saved, save_to=save_session))
+                                session=saved, save_to=save_session, viewer=viewer, save_rrd=save_rrd,
+                                resume=resume))
 
 
 def _external_odometry(dataset, data: Path, dataloader: str, cfg, path: Optional[Path], frame: str,
@@ -163,6 +169,8 @@ def simulate(output: Path = typer.Argument(..., help="folder to write the KITTI-
              seed: int = typer.Option(0, help="world seed (same seed, same bytes)"),
              scans: Optional[int] = typer.Option(None, help="number of scans (default: the full route)"),
              traffic: int = typer.Option(0, help="moving cars on the route (half oncoming, half ahead)"),
+             world: str = typer.Option("town", "--world", help="town, or a perceptual-aliasing world: repeated "
+                                                              "(identical blocks), corridor or car_park"),
              along: Optional[Path] = typer.Option(
                  None, "--along", help="lay the world along this KITTI pose file (left-camera frame, e.g. a "
                                        "ground truth) and drive it, instead of the town and its route"),
@@ -172,15 +180,22 @@ def simulate(output: Path = typer.Argument(..., help="folder to write the KITTI-
              calib_sequence: Optional[str] = typer.Option(
                  None, "--calib-sequence", help="the line of a Tr table to use (default: the pose file's name, "
                                                 "e.g. 08 for 08.txt)")) -> None:
-    """Write a synthetic sequence (64-beam scans, labels, ground truth) in the KITTI layout: the town and
-    its route, or a world laid along given poses (--along)."""
-    from slam.simulation import SimParams
+    """Write a synthetic sequence (64-beam scans, labels, ground truth) in the KITTI layout: the town (or an
+    aliasing world, --world) and its route, or a world laid along given poses (--along)."""
+    from typing import get_args
+
+    from slam.errors import ConfigError
+    from slam.simulation import SimParams, WorldKind
     from slam.simulation import simulate as run_simulation
 
+    if world not in get_args(WorldKind):
+        raise ConfigError(f"unknown world {world!r} (one of {', '.join(get_args(WorldKind))})")
     if along is not None:
+        if world != "town":
+            raise ConfigError("--world is not available with --along")
         seq = _simulate_along(output, seed, scans, traffic, along, calib, calib_sequence)
     else:
-        seq = _simulate_with_bar(run_simulation, output, seed, scans, SimParams(traffic_cars=traffic))
+        seq = _simulate_with_bar(run_simulation, output, seed, scans, SimParams(traffic_cars=traffic, world=world))
     typer.echo(f"wrote {seq}  (run it: pse-slam run {output} --sequence 00)")
 
 
@@ -225,7 +240,8 @@ def demo(output: Optional[Path] = typer.Option(None, "--output", "-o", help="res
          data_dir: Path = typer.Option(Path("data/demo"), help="where the synthetic world is written (reused if present)"),
          seed: int = typer.Option(0), scans: Optional[int] = typer.Option(None),
          descriptor: Optional[str] = DESC_OPT, local_map: Optional[str] = LOCAL_MAP_OPT,
-         config: Optional[Path] = typer.Option(None, "--config", "-c")) -> None:
+         config: Optional[Path] = typer.Option(None, "--config", "-c"),
+         viewer: bool = VIEWER_OPT, save_rrd: Optional[Path] = SAVE_RRD_OPT) -> None:
     """Build the built-in synthetic world and run everything on it, offline."""
     from slam.datasets import get_dataset
     from slam.runner import run_sequence
@@ -234,7 +250,7 @@ def demo(output: Optional[Path] = typer.Option(None, "--output", "-o", help="res
     cfg = _config(config, descriptor, local_map)
     _simulate_with_bar(run_simulation, data_dir, seed, scans)
     dataset = get_dataset("kitti", data_dir, sequence="00")
-    _print_summary(run_sequence(dataset, cfg, output))
+    _print_summary(run_sequence(dataset, cfg, output, viewer=viewer, save_rrd=save_rrd))
 
 
 @app.command()
@@ -269,6 +285,30 @@ def evaluate(gt: Path = typer.Argument(..., help="ground-truth poses (KITTI or T
     if json_out:
         json_out.write_text(text)
     typer.echo(text)
+
+
+@app.command()
+@user_errors
+def report(results: list[Path] = typer.Argument(..., help="results folders written by `pse-slam run`"),
+           output: Optional[Path] = typer.Option(None, "--output", "-o", help="with several folders: the comparison "
+                                                 "page (default results/comparison_<time>.html)"),
+           gt: Optional[Path] = typer.Option(None, "--gt", help="one folder: ground truth (KITTI poses, the folder's "
+                                             "frame) for a folder written without ground_truth_kitti.txt"),
+           replot: bool = typer.Option(False, "--replot", help="redraw the plots from the folder's files")) -> None:
+    """report.html in each results folder (metrics, plots, loops, config); several folders are also
+    compared side by side on one page. Every page is self-contained (opens offline)."""
+    import time
+
+    from slam.errors import ConfigError
+    from slam.report import write_comparison, write_report
+
+    if gt is not None and len(results) > 1:
+        raise ConfigError("--gt goes with one results folder")
+    for folder in results:
+        typer.echo(f"wrote {write_report(folder, gt_file=gt, replot=replot)}")
+    if len(results) > 1:
+        output = output or Path("results") / f"comparison_{time.strftime('%Y%m%d_%H%M%S')}.html"
+        typer.echo(f"wrote {write_comparison(results, output)}")
 
 
 @app.command("dump-config")
@@ -513,3 +553,7 @@ def bench_relocalize_cmd(output: Path = typer.Option(Path("results/bench_relocal
 
     typer.echo(json.dumps(bench_relocalize(output, seed, queries=queries, unmapped_queries=unmapped,
                                            progress=progress), indent=2))
+
+
+# `bench pipeline`, `bench scale` and `batch` live in slam/cli_perf.py and register themselves here.
+from slam import cli_perf as _cli_perf  # noqa: E402,F401

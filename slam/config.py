@@ -177,6 +177,32 @@ class PoseGraphConfig(Section):
     extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")
 
 
+class ConsistencyConfig(Section):
+    """Checks a verified loop must pass before it shapes the map (on top of the robust kernel)."""
+
+    enabled: bool = Field(True, description="Mahalanobis gate: the loop must agree with the graph within "
+                          "the graph's uncertainty (joint marginal of the two keyframes)")
+    probability: float = Field(0.999, gt=0, lt=1, description="chi-square bound of the gate and of GNC's inliers")
+    loop_sigma_m: float = Field(0.2, gt=0, description="translation sigma added to ICP's covariance in the "
+                                "checks (ICP's own is millimetres and ignores aliasing)")
+    loop_sigma_deg: float = Field(1.0, gt=0, description="rotation sigma added likewise (deg)")
+    group_check: Literal["gnc", "none"] = Field("gnc", description="loops must agree with each other: GTSAM's "
+                                                 "graduated non-convexity (TLS) over every verified loop")
+    readmit_factor: float = Field(4.0, ge=1, description="the group check may let in a loop the gate held back "
+                                  "only if its chi-square was under this times the gate's bound (an aliased "
+                                  "cluster far from the graph stays out)")
+    group_every_keyframes: int = Field(10, ge=1, description="run the group check at most this often (it is "
+                                       "batch), and at the end of the run")
+    inject_outliers: float = Field(0.0, ge=0, lt=1, description="testing: this fraction of the loops offered to "
+                                   "the graph are random wrong ones (marked injected in loops.csv)")
+    inject_kind: Literal["random", "slide"] = Field("random", description="random: to any older keyframe, "
+                                                    "claiming a pose within inject_max_m at any yaw; slide: to an older keyframe "
+                                                    "near in the graph, claiming its graph pose slid 1-inject_max_m along the "
+                                                    "heading (a repeated facade)")
+    inject_max_m: float = Field(10.0, gt=0, description="injected loops' claimed offset bound (m)")
+    inject_seed: int = 0
+
+
 class SessionConfig(Section):
     """Runs against a saved session (multi-session mapping)."""
 
@@ -196,6 +222,18 @@ class RelocalizationConfig(Section):
 
 class OutputConfig(Section):
     flush_every_keyframes: int = Field(50, ge=1, description="rewrite pose files this often during a run")
+    report: bool = Field(True, description="plots (plot_*.png) and report.html in the results folder at the end")
+
+
+class ViewerConfig(Section):
+    """The rerun view of a run (`--viewer`, `--save-rrd`); nothing is logged without one of them."""
+
+    scan_every: int = Field(1, ge=1, description="log every n-th scan")
+    max_scan_points: int = Field(30000, ge=100, description="a logged scan is thinned to at most this many points")
+    max_map_points: int = Field(100000, ge=100, description="... and a keyframe's local map to this many")
+    projection_grid: int = Field(60, ge=8, description="spherical projection image, cells per side (pse-match: its own)")
+    projection_max_range_m: float = Field(50.0, gt=0, description="... its range for proximity 0 (m)")
+    projection_zoom: float = Field(2.0, ge=1, description="... its elevation stretch (loopclosure/projection.py)")
 
 
 class SlamConfig(Section):
@@ -206,9 +244,11 @@ class SlamConfig(Section):
     loop_closure: LoopClosureConfig = LoopClosureConfig()
     verification: VerificationConfig = VerificationConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+    consistency: ConsistencyConfig = ConsistencyConfig()
     session: SessionConfig = SessionConfig()
     relocalization: RelocalizationConfig = RelocalizationConfig()
     output: OutputConfig = OutputConfig()
+    viewer: ViewerConfig = ViewerConfig()
 
 
 def load_config(path: Path | None = None, **overrides: dict) -> SlamConfig:

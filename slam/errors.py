@@ -27,3 +27,11 @@ class BadScanError(DataError):
 
 class DependencyError(SlamError):
     """An optional dependency is missing; the message says what to install."""
+
+
+class OutputError(SlamError):
+    """A results file could not be written (disk full, permissions). What was written before stays."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path = Path(path)
+        super().__init__(f"{path}: {problem}")

@@ -30,6 +30,13 @@ class LoopRecord:
     distance: float
     result: VerificationResult
     in_map: bool = False  # the match is a keyframe of a saved session (match_scan indexes its scans)
+    injected: bool = False  # a wrong loop planted for testing (consistency.inject_outliers)
+    chi2: float | None = None  # Mahalanobis distance^2 of the loop against the graph, when gated
+    handle: int | None = None  # the loop's factor in the pose graph while it is there
+    verified: bool = False  # ICP's verdict (result.accepted may be overturned by the consistency checks)
+
+    def __post_init__(self):
+        self.verified = bool(self.result.accepted)
 
 
 @dataclass
@@ -65,6 +72,7 @@ class LoopCloser:
         self.queries: list[RetrievalRecord] = []
         self.first_id = 0  # ids below are a saved map's keyframes
         self.implausible = 0  # candidates skipped: farther in the graph than the odometry can drift
+        self.stored = None  # slam.resume.ResumeState: ICP results of a resumed run, used instead of ICP
 
     def add_map(self, session) -> None:
         """Make a saved session's keyframes (slam.session.Session) searchable by every query,
@@ -118,9 +126,13 @@ class LoopCloser:
         match = self.keyframes[cand.match]
         known = same_frame is None or same_frame(match.id)
         T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id)) if known else None
-        with self.timer("verification"):
-            result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw),
-                                          keys=(kf.id, match.id))
+        result = None
+        if self.stored is not None and match.id >= self.first_id:
+            result = self.stored.result(kf.scan, match.scan)
+        if result is None:
+            with self.timer("verification"):
+                result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw),
+                                              keys=(kf.id, match.id))
         logger.debug("loop %d->%d d=%.3f: %s", kf.id, match.id, cand.distance, result.reason)
         return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result,
                           in_map=match.id < self.first_id)

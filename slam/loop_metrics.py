@@ -11,7 +11,8 @@ import numpy as np
 
 from slam import geometry
 
-__all__ = ["QueryRecord", "LoopPR", "loop_precision_recall", "accepted_loop_errors", "count_wrong_loops",
+__all__ = ["QueryRecord", "LoopPR", "loop_precision_recall", "precision_recall_from_gaps",
+           "accepted_loop_errors", "count_wrong_loops",
            "has_eligible_positive"]
 
 
@@ -73,8 +74,19 @@ def loop_precision_recall(records: Sequence[QueryRecord], gt_poses: np.ndarray,
     rec = [r for r in records if r.match >= 0]
     q = np.array([r.query for r in rec], dtype=int)
     m = np.array([r.match for r in rec], dtype=int)
-    d = np.array([r.distance for r in rec], dtype=float)
     gap = np.linalg.norm(pos[q] - pos[m], axis=1) if rec else np.zeros(0)
+    return precision_recall_from_gaps(records, gap, true_radius, false_radius)
+
+
+def precision_recall_from_gaps(records: Sequence[QueryRecord], gaps: np.ndarray, true_radius: float = 3.0,
+                               false_radius: float = 20.0) -> LoopPR:
+    """`loop_precision_recall` with the ground-truth distances already measured: gaps (M,) in m,
+    query to match, of the records with a match (match >= 0), in their order (retrieval.csv keeps them)."""
+    rec = [r for r in records if r.match >= 0]
+    gap = np.asarray(gaps, dtype=float).reshape(-1)
+    if len(gap) != len(rec):
+        raise ValueError(f"{len(gap)} gaps for {len(rec)} records with a match")
+    d = np.array([r.distance for r in rec], dtype=float)
     true, false = gap < true_radius, gap > false_radius
     n_pos = sum(r.eligible_positive for r in records) + sum(
         bool(t) and not r.eligible_positive for r, t in zip(rec, true))
@@ -112,3 +124,49 @@ def count_wrong_loops(errors: Sequence[tuple[float, float]], max_trans_m: float 
                       max_rot_deg: float = 5.0) -> int:
     """Number of loops whose error exceeds max_trans_m (m) or max_rot_deg (deg)."""
     return sum(1 for t, r in errors if t > max_trans_m or r > max_rot_deg)
+
+
+def revisit_coverage(kf_scans: Sequence[int], gt_poses: np.ndarray, closed_queries: Sequence[int],
+                     min_gap_scans: int, radius: float = 3.0, reverse_deg: float = 150.0,
+                     max_keyframes: int = 25) -> dict:
+    """Which revisits got a loop. A keyframe revisits when an older keyframe (more than
+    min_gap_scans before it) lies within `radius` of it in ground truth: reverse when the nearest
+    one faces the other way (relative yaw over reverse_deg), same when under 180 - reverse_deg,
+    turned in between. Consecutive revisiting keyframes of one kind, along one earlier passage
+    (the nearest older keyframe moves on by under min_gap_scans), form one revisit, cut every
+    max_keyframes keyframes (one street, about 50 m at 2 m keyframes). A revisit is closed when one of
+    `closed_queries` (query scans of accepted loops) is among its keyframes. Returns per kind:
+    revisits, closed, and the open ones' first and last keyframe scans."""
+    ks = np.asarray(kf_scans, dtype=int)
+    pos = gt_poses[ks, :3, 3]
+    yaw = np.array([geometry.yaw_of(gt_poses[k]) for k in ks])
+    kinds, near = [], []
+    for i, k in enumerate(ks):
+        older = np.flatnonzero(ks < k - min_gap_scans)
+        d = np.linalg.norm(pos[older] - pos[i], axis=1) if older.size else np.zeros(0)
+        if not d.size or d.min() > radius:
+            kinds.append(None)
+            near.append(-1)
+            continue
+        near.append(int(ks[older[np.argmin(d)]]))
+        turn = abs(np.degrees(np.angle(np.exp(1j * (yaw[i] - yaw[older[np.argmin(d)]])))))
+        kinds.append("reverse" if turn > reverse_deg else "same" if turn < 180 - reverse_deg else "turned")
+    closed = set(int(q) for q in closed_queries)
+    out = {kind: {"revisits": 0, "closed": 0, "open_scans": []} for kind in ("same", "reverse", "turned")}
+    i = 0
+    while i < len(ks):
+        if kinds[i] is None:
+            i += 1
+            continue
+        j = i
+        while (j + 1 < len(ks) and kinds[j + 1] == kinds[i] and j + 1 - i < max_keyframes
+               and abs(near[j + 1] - near[j]) < min_gap_scans):
+            j += 1
+        entry = out[kinds[i]]
+        entry["revisits"] += 1
+        if closed & set(ks[i:j + 1].tolist()):
+            entry["closed"] += 1
+        else:
+            entry["open_scans"].append([int(ks[i]), int(ks[j])])
+        i = j + 1
+    return out

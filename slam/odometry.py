@@ -82,6 +82,21 @@ class KissOdometry:
         return OdometryResult(self._kiss.last_pose.copy(), points, sigma)
 
 
+    def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Continue from known poses (a resumed run): the local map gets each (points (N,3)
+        deskewed sensor frame, T_world_scan (4,4)) as if KISS-ICP had registered them there, and
+        the constant-velocity model the motion between the last two."""
+        kiss = self._kiss
+        scans = [(points, geometry.orthonormalize(T)) for points, T in scans]  # Sophus aborts on drift
+        for points, T in scans:
+            frame = kiss.preprocessor.preprocess(points, np.array([]), np.eye(4))
+            _, downsampled = kiss.voxelize(frame)
+            kiss.local_map.update(downsampled, T)
+        if scans:
+            kiss.last_pose = scans[-1][1].copy()
+            kiss.last_delta = geometry.inv(scans[-2][1]) @ scans[-1][1] if len(scans) > 1 else np.eye(4)
+
+
 def azimuth_timestamps(points: np.ndarray) -> np.ndarray:
     """(N,) sweep times in [0,1] of a spinning LiDAR from each point's azimuth.
 

@@ -8,12 +8,13 @@ import numpy as np
 
 from slam import geometry
 from slam.config import SlamConfig
+from slam.consistency import LoopConsistency
 from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
 from slam.local_map import get_local_map
 from slam.loop_closer import LoopCloser, LoopRecord
 from slam.odometry import Deskewer, KissOdometry, azimuth_timestamps
-from slam.pose_graph import PoseGraph, sigmas_to_information
+from slam.pose_graph import PoseGraph, odometry_information
 from slam.session import Session
 from slam.timing import StageTimer
 
@@ -65,6 +66,7 @@ class SlamPipeline:
                             if config.loop_closure.enabled else None)
         if session is not None and self.loop_closer is not None:
             self.loop_closer.add_map(session)
+        self.consistency = LoopConsistency(config.consistency)
         self.keyframes: list[Keyframe] = []
         self.odom_poses: list[np.ndarray] = []
         self.scan_keyframe: list[int] = []  # position in self.keyframes each scan hangs from
@@ -72,11 +74,13 @@ class SlamPipeline:
         self.jumps = 0  # keyframe edges down-weighted because the odometry jumped
         self._pending: list[tuple[Keyframe, float]] = []  # keyframes waiting for their local map
         self._leading_skips = 0
-        self._edges: list[tuple] = []  # factors of this run, replayed when it is aligned to the session
+        self._edges: list[tuple] = []  # odometry factors of this run, replayed when it is aligned to the session
         self._unaligned: list[LoopRecord] = []  # accepted loops into the session, before alignment
         self._step_cov = np.zeros((6, 6))  # summed step covariance since the last keyframe
         self._cov_complete = True
         self._jumped = False
+        self.last_points: np.ndarray | None = None  # the last process_pose / replay_scan scan, deskewed
+        self.last_sigma = float("nan")  # the odometry uncertainty given to the local map for the last scan
 
     @property
     def odometry(self) -> KissOdometry:
@@ -126,10 +130,33 @@ class SlamPipeline:
                 self._deskewer = Deskewer(self.config.odometry.max_num_threads)
             with self.timer("deskew"):
                 points = self._deskewer.to_mid_sweep(points, times, geometry.inv(self.odom_poses[-1]) @ T_odom)
+        self.last_points = points
         return self._add(index, stamp, T_odom, points, frame.labels, sigma)
+
+    def replay_scan(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray, sigma: float) -> ScanResult:
+        """`process_scan` for a scan KISS-ICP already registered at T_odom (a resumed run): the
+        sweep is deskewed as KISS-ICP did (with the previous step's motion) and the local map gets
+        KISS-ICP's threshold `sigma` (NaN: unknown, the external-odometry default)."""
+        T_odom = np.asarray(T_odom, dtype=float)
+        points, times = frame.points, self._sweep_times(frame)
+        if times is not None and self.config.data.deskew and len(times) == len(points):
+            delta = geometry.inv(self.odom_poses[-2]) @ self.odom_poses[-1] if len(self.odom_poses) > 1 else np.eye(4)
+            if self._deskewer is None:
+                self._deskewer = Deskewer(self.config.odometry.max_num_threads)
+            with self.timer("deskew"):
+                points = self._deskewer.to_mid_sweep(points, times, delta)
+        self.last_points = points
+        sigma = self.config.odometry.external.sigma_m if not np.isfinite(sigma) else float(sigma)
+        return self._add(index, stamp, T_odom, points, frame.labels, sigma)
+
+    def continue_odometry(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Go on with KISS-ICP after scans fed with `process_pose` (a resumed run): scans are the
+        last few (points deskewed, T_odom) to start its local map from."""
+        self.odometry.prime(scans)
 
     def _add(self, index: int, stamp: float, T_odom: np.ndarray, points: np.ndarray,
              labels: np.ndarray | None, sigma: float) -> ScanResult:
+        self.last_sigma = sigma
         with self.timer("local_map"):
             self.local_map.add_scan(T_odom, points, labels, sigma)
         result = ScanResult(index, T_odom)
@@ -148,6 +175,10 @@ class SlamPipeline:
         records = []
         while self._pending:
             records.extend(self._finish_keyframe(*self._pending.pop(0)))
+        if self.loop_closer is not None:
+            with self.timer("consistency"):
+                self.consistency.group_check(self.graph, self._insert, self._remove)
+            self.graph.optimize()
         return records
 
     def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:
@@ -181,7 +212,7 @@ class SlamPipeline:
                 info = self._odometry_information(T_prev_kf)
                 self.graph.add_keyframe(kf.id, guess)
                 self.graph.add_odometry(prev.id, kf.id, T_prev_kf, info)
-                self._edges.append(("odometry", prev.id, kf.id, T_prev_kf, info))
+                self._edges.append((prev.id, kf.id, T_prev_kf, info))
             else:
                 self.graph.add_keyframe(kf.id, T_odom)
         self._step_cov, self._cov_complete, self._jumped = np.zeros((6, 6)), True, False
@@ -196,10 +227,7 @@ class SlamPipeline:
         if self._cov_complete and np.trace(self._step_cov) > 0:
             info = np.linalg.inv(self._step_cov + 1e-12 * np.eye(6))
         else:
-            dist = float(np.linalg.norm(T_rel[:3, 3]))
-            trans = pg.odom_trans_sigma_m + pg.odom_trans_sigma_per_m * dist
-            rot = np.radians(pg.odom_rot_sigma_deg + pg.odom_rot_sigma_deg_per_m * dist)
-            info = sigmas_to_information(rot, trans)
+            info = odometry_information(pg, T_rel)
         if self._jumped:
             self.jumps += 1
             info = info / ext.jump_sigma_scale**2
@@ -218,25 +246,44 @@ class SlamPipeline:
     def _close_loops(self, kf: Keyframe) -> list[LoopRecord]:
         records = [] if self.loop_closer is None else self.loop_closer.process(kf, self.pose, self._same_frame)
         with self.timer("graph_update"):
+            offered = []
             for rec in records:
                 if not rec.result.accepted:
                     continue
                 if rec.in_map and not self.aligned:
                     self._unaligned.append(rec)
                     continue
-                self._add_loop(rec)
+                offered.append(rec)
+            if offered:
+                injected = self.consistency.inject(kf, self.keyframes[:kf.id - self.first_id],
+                                                   self.config.loop_closure.exclusion_keyframes, offered[0],
+                                                   self.graph.pose)
+                records = records + injected
+                offered += injected
+            for rec in offered:
+                self._offer(rec)
             if not self.aligned and self._unaligned:
                 self._try_align()
             self.graph.optimize()
+        if self.loop_closer is not None and self.consistency.keyframe_done():
+            with self.timer("consistency"):
+                self.consistency.group_check(self.graph, self._insert, self._remove)
         self.loops.extend(records)
         return records
 
-    def _add_loop(self, rec: LoopRecord) -> None:
+    def _offer(self, rec: LoopRecord) -> None:
+        """A verified loop in the graph's frame: into the graph if the consistency gate passes it."""
         if rec.in_map and rec.match not in self.graph:
             self.graph.add_fixed(rec.match, self.session.T_map[rec.match])
-        self.graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
-        if not rec.in_map:
-            self._edges.append(("loop", rec.match, rec.query, rec.result.T_match_query, rec.result.information))
+        if self.consistency.admit(self.graph, rec):
+            self._insert(rec)
+
+    def _insert(self, rec: LoopRecord) -> None:
+        rec.handle = self.graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
+
+    def _remove(self, rec: LoopRecord) -> None:
+        self.graph.remove_loop(rec.handle)
+        rec.handle = None
 
     def _try_align(self) -> None:
         """Place this run in the session's map once `session.alignment_loops` accepted loops into
@@ -258,10 +305,17 @@ class SlamPipeline:
         self.graph = self._new_graph(anchor_first=False)
         for k in self.keyframes:
             self.graph.add_keyframe(k.id, A @ current[k.id])
-        for kind, i, j, T, info in self._edges:
-            (self.graph.add_odometry if kind == "odometry" else self.graph.add_loop)(i, j, T, info)
-        for j in best:
-            self._add_loop(self._unaligned[j])
+        for i, j, T, info in self._edges:
+            self.graph.add_odometry(i, j, T, info)
+        for rec in self.consistency.offered:  # loops within this run that are in the graph
+            if rec.handle is not None:
+                self._insert(rec)
+        for j in best:  # they define the alignment: in without the gate, but the group check sees them
+            rec = self._unaligned[j]
+            if rec.match not in self.graph:
+                self.graph.add_fixed(rec.match, self.session.T_map[rec.match])
+            self.consistency.offered.append(rec)
+            self._insert(rec)
         for j, rec in enumerate(self._unaligned):
             if j not in best:  # verified, but contradicted by the loops that placed the run
                 rec.result.accepted, rec.result.reason = False, "disagrees with the map alignment"

@@ -6,7 +6,7 @@ import numpy as np
 from slam.datasets.base import Dataset
 from slam.evaluation import evaluate_trajectories
 from slam.loop_metrics import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
-                               loop_precision_recall)
+                               loop_precision_recall, revisit_coverage)
 from slam.pipeline import SlamPipeline
 
 LOOP_PROTOCOL = ("retrieval: top-1 of each keyframe query over keyframes older than the exclusion "
@@ -25,6 +25,8 @@ def run_metrics(pipeline: SlamPipeline, dataset: Dataset, poses: np.ndarray, sta
                   "rejected": len(pipeline.loops) - len(accepted)},
         "timing": pipeline.timer.summary(), "wall_s": wall_s, "fps": n / wall_s if wall_s > 0 else None,
     }
+    if pipeline.loop_closer is not None:
+        metrics["loops"]["consistency"] = pipeline.consistency.summary()
     gt = dataset.gt_poses
     if gt is None or len(gt) < n:
         return metrics
@@ -37,6 +39,11 @@ def run_metrics(pipeline: SlamPipeline, dataset: Dataset, poses: np.ndarray, sta
     if pipeline.loop_closer is not None:
         metrics["loops"]["skipped_implausible"] = pipeline.loop_closer.implausible
         metrics["loops"]["retrieval"] = _retrieval_pr(pipeline, gt)
+        lc = pipeline.config.loop_closure
+        gap = max(lc.exclusion_seconds * pipeline.config.data.scan_rate_hz, 1)
+        own = [k.scan for k in pipeline.keyframes]
+        if own:
+            metrics["loops"]["revisits"] = revisit_coverage(own, gt, [r.query_scan for r in accepted], int(gap))
     metrics["loops"]["protocol"] = LOOP_PROTOCOL
     return metrics
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import resource
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,11 +14,13 @@ from tqdm import tqdm
 from slam import geometry
 from slam.config import SlamConfig, dump_config
 from slam.datasets.base import Dataset
-from slam.errors import BadScanError, DataError
+from slam.errors import BadScanError, DataError, SlamError
 from slam.outputs import ResultsWriter, results_dir
 from slam.pipeline import SlamPipeline, resolve_azimuth_times
 from slam.run_metrics import run_metrics
+from slam.resume import load_resume
 from slam.session import Session, build_session, check_compatible, save_session
+from slam.viewer import NullViewer, Viewer, get_viewer
 
 logger = logging.getLogger(__name__)
 
@@ -53,17 +56,28 @@ class _Run:
     """One pass over a dataset: reads each scan, feeds the pipeline, writes what it produced."""
 
     def __init__(self, dataset: Dataset, pipeline: SlamPipeline, writer: ResultsWriter, stamps: np.ndarray,
-                 config: SlamConfig, odometry=None):
+                 config: SlamConfig, odometry=None, viewer: Viewer | None = None):
         self.dataset, self.pipeline, self.writer, self.stamps, self.config = dataset, pipeline, writer, stamps, config
+        self.viewer = viewer or NullViewer()
         self.odometry = odometry
         self.odom_poses = None if odometry is None else _anchored(odometry)
         self.jump_scans = set() if odometry is None else {j.scan for j in odometry.jumps}
-        self.skipped = self.no_odometry = 0
+        self.skipped = self.no_odometry = self.bad_stamps = 0
+        self.last_stamp = -np.inf
+        self.recent: deque = deque(maxlen=10)  # last replayed scans of a resumed run, to prime KISS-ICP
+        self.source = str(getattr(dataset, "stamps_source", None) or getattr(dataset, "path", None) or dataset.name)
 
-    def step(self, i: int) -> None:
-        """Process scan i and write what it produced; an unusable scan is skipped and counted."""
+    def step(self, i: int, T_done: np.ndarray | None = None, sigma_done: float = np.nan) -> None:
+        """Process scan i and write what it produced; an unusable scan is skipped and counted.
+        T_done, sigma_done: its odometry pose and KISS-ICP threshold from an interrupted run being
+        resumed (used instead of KISS-ICP)."""
         pipeline = self.pipeline
         try:
+            stamp = float(self.stamps[i])
+            if not stamp > self.last_stamp:  # also NaN
+                self.bad_stamps += 1
+                raise BadScanError(self.source, f"scan {i}: timestamp {stamp:.6f} s does not advance past "
+                                                f"{self.last_stamp:.6f} s (duplicate or out of order)")
             frame = self.dataset[i]
             if self.odometry is not None and not self.odometry.valid[i]:
                 self.no_odometry += 1
@@ -74,16 +88,21 @@ class _Run:
             if pipeline.skip_scan(i):
                 self.writer.write_odometry(pipeline.odom_poses[-1])
             return
+        self.last_stamp = stamp
         before = len(pipeline.odom_poses)
-        if self.odometry is None:
+        if T_done is not None and self.odometry is None:
+            result = pipeline.replay_scan(i, frame, stamp, T_done, sigma_done)
+            self.recent.append((pipeline.last_points, T_done))
+        elif self.odometry is None:
             result = pipeline.process_scan(i, frame, float(self.stamps[i]))
         else:
             cov = None if self.odometry.covariances is None else self.odometry.covariances[i]
             result = pipeline.process_pose(i, frame, float(self.stamps[i]), self.odom_poses[i], cov,
                                            jump=i in self.jump_scans)
         for T in pipeline.odom_poses[before:]:  # leading skipped scans get the first pose
-            self.writer.write_odometry(T)
+            self.writer.write_odometry(T, pipeline.last_sigma)
         self.write_loops(result.loops)
+        self.viewer.on_scan(i, frame, result, pipeline)
         if result.keyframe is not None and len(pipeline.keyframes) % self.config.output.flush_every_keyframes == 0:
             self.flush()
 
@@ -94,6 +113,7 @@ class _Run:
                 self.writer.write_loop(rec)
 
     def flush(self) -> np.ndarray:
+        self.writer.rewrite_loops([r for r in self.pipeline.loops if not r.in_map])
         poses = self.pipeline.scan_poses()
         self.writer.set_anchor(self._anchor())
         self.writer.flush_poses(poses, self.stamps)
@@ -104,38 +124,76 @@ class _Run:
         return self.pipeline.session.anchor if self.pipeline.session is not None and self.pipeline.aligned else None
 
 
+def _replay(run: _Run, done, n: int) -> None:
+    """Feed the scans an interrupted run had done, at its odometry poses and with its ICP results."""
+    pipeline, writer = run.pipeline, run.writer
+    if pipeline.loop_closer is not None:
+        pipeline.loop_closer.stored = done
+    writer.muted = True
+    logger.info("replaying the %d scans the interrupted run had done", len(done.odometry))
+    try:
+        for i in range(min(len(done.odometry), n)):
+            run.step(i, done.odometry[i], done.sigma[i])
+    finally:
+        writer.muted = False
+    if pipeline.loop_closer is not None:
+        pipeline.loop_closer.stored = None
+    if run.odometry is None and run.recent:
+        pipeline.continue_odometry(list(run.recent))
+    logger.info("replayed %d scans: %d keyframes, %d loops", len(done.odometry), len(pipeline.keyframes),
+                sum(r.result.accepted for r in pipeline.loops))
+
+
 def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = None,
                  progress: bool = True, max_scans: int | None = None, odometry=None,
-                 session: Session | None = None, save_to: Path | None = None) -> RunSummary:
+                 session: Session | None = None, save_to: Path | None = None, viewer: bool = False,
+                 save_rrd: Path | None = None, resume: bool = False) -> RunSummary:
     """Run SLAM over `dataset`, writing the results folder as it goes; returns a summary.
 
     odometry: an ExternalOdometry (slam.datasets.odometry_source) to use instead of KISS-ICP.
     session: a saved map to close loops into (this run is joined to it); save_to: write the
     session of this run (joined with `session` when it was aligned to it) into this folder.
+    viewer: stream the run to a live rerun viewer; save_rrd: write a rerun recording (.rrd) there.
+    resume: `output` holds an interrupted run of the same config: replay what it wrote (see
+    slam.resume), then go on from the first scan it had not done.
     """
     if session is not None:
         check_compatible(session, config.loop_closure.descriptor)
+    if resume and output is None:
+        raise SlamError("--resume needs the results folder of the interrupted run (-o)")
     folder = results_dir(output, dataset.name)
-    (folder / "config.yaml").write_text(dump_config(config))
     gt = dataset.gt_poses
     anchor = gt[0] if gt is not None else np.eye(4)
-    writer = ResultsWriter(folder, dataset.to_gt_frame, anchor)
+    done = load_resume(folder, dump_config(config), dataset.from_gt_frame, anchor) if resume else None
+    if done is None:
+        (folder / "config.yaml").write_text(dump_config(config))
+    writer = ResultsWriter(folder, dataset.to_gt_frame, anchor, resume=done is not None)
     pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session)
     stamps = _stamps(dataset, config.data.scan_rate_hz)
-    run = _Run(dataset, pipeline, writer, stamps, config, odometry)
+    show = get_viewer(config.viewer, viewer, save_rrd)  # chosen once: NullViewer unless asked for
+    show.start(None if gt is None else geometry.inv(gt[0]) @ gt)
+    run = _Run(dataset, pipeline, writer, stamps, config, odometry, show)
     n = len(dataset) if max_scans is None else min(max_scans, len(dataset))
     start = time.perf_counter()
     bar = tqdm(range(n), desc=f"pse-slam {dataset.name}", unit="scan", disable=not progress, dynamic_ncols=True)
     try:
+        if done is not None:
+            _replay(run, done, n)
         for i in bar:
+            if done is not None and i < len(done.odometry):
+                continue
             run.step(i)
             bar.set_postfix(kf=len(pipeline.keyframes), loops=pipeline.graph.num_loops)
         if not pipeline.odom_poses:
             raise BadScanError(getattr(dataset, "root", dataset.name), "no readable scan in the sequence")
         run.write_loops(pipeline.finish())
+        show.on_finish(pipeline)
         poses = run.flush()
         pipeline.graph.write_g2o(folder / "graph.g2o")
         metrics = run_metrics(pipeline, dataset, poses, stamps, run.skipped, time.perf_counter() - start)
+        metrics["skipped_timestamps"] = run.bad_stamps
+        if getattr(dataset, "ends_early_s", None) is not None:
+            metrics["topic_ends_before_bag_s"] = dataset.ends_early_s
         metrics["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         if odometry is not None:
             metrics["odometry"] = {"source": odometry.source, "association": odometry.association,
@@ -161,6 +219,27 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     finally:
         bar.close()
         writer.close()
+        show.close()
+    _write_report(folder, pipeline, dataset, len(poses), config)
     accepted = sum(r.result.accepted for r in pipeline.loops)
     return RunSummary(folder, len(pipeline.odom_poses), len(pipeline.keyframes), run.skipped,
                       accepted, len(pipeline.loops) - accepted, metrics)
+
+
+def _write_report(folder: Path, pipeline: SlamPipeline, dataset: Dataset, n: int, config: SlamConfig) -> None:
+    """retrieval.csv, ground_truth_kitti.txt, plots and report.html (slam/report.py): extras that
+    are rebuilt from the folder by `pse-slam report`, so a failure here is a warning, never the run's."""
+    from slam.report import write_report
+    from slam.report_data import RETRIEVAL, write_ground_truth, write_retrieval
+
+    try:
+        gt = dataset.gt_poses
+        gt = gt[:n] if gt is not None and len(gt) >= n else None
+        if pipeline.loop_closer is not None:
+            write_retrieval(folder / RETRIEVAL, pipeline.loop_closer.queries, [k.scan for k in pipeline.keyframes], gt)
+        if gt is not None:
+            write_ground_truth(folder, dataset.to_gt_frame(gt))
+        if config.output.report:
+            write_report(folder)
+    except Exception as e:  # noqa: BLE001 - the run's own files are written; these are extras
+        logger.warning("%s: plots / report not written (%s: %s)", folder, type(e).__name__, e)

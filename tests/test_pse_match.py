@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from loopclosure.descriptors import get_descriptor
-from loopclosure.descriptors.pse_match import DEFAULT_WEIGHTS, relative_yaw
+from loopclosure.descriptors.pse_match import DEFAULT_WEIGHTS, YawProfiles, relative_yaw, yaw_profiles
 from loopclosure.model import ModelConfig, PSEMatchNet, SphericalConv
 from loopclosure.projection import INCIDENCE, PROXIMITY, spherical_projection
 from loopclosure.semantics import GROUND, OBJECT, STRUCTURE
@@ -128,6 +128,21 @@ def test_relative_yaw_from_profiles():
     assert relative_yaw(np.zeros((2, 60)), base) is None
 
 
+def test_cached_profile_fft_gives_the_same_yaw_as_plain_profiles():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = rng.random((2, 60)).astype(np.float32)
+        b = np.roll(a, int(rng.integers(60)), axis=1) + 0.3 * rng.random((2, 60)).astype(np.float32)
+        A, B = yaw_profiles(a), yaw_profiles(b)
+        assert relative_yaw(A, B) == relative_yaw(A, b) == relative_yaw(a, B) == relative_yaw(a, b)
+    flat = yaw_profiles(np.ones((2, 60), np.float32))
+    assert relative_yaw(flat, A) is None and relative_yaw(A, flat) is None
+    assert not A.flags.writeable  # the cached FFT cannot go stale
+    copy = A.copy()  # writeable copies carry no cache: transformed per call
+    copy[0] = 0.0
+    assert relative_yaw(copy, b) == relative_yaw(np.asarray(copy), b)
+
+
 def test_missing_weights_name_the_file_and_the_training_command(tmp_path):
     with pytest.raises(DependencyError, match="pse-slam train"):
         get_descriptor("pse-match", weights=str(tmp_path / "none.pt"))
@@ -155,6 +170,8 @@ def test_shipped_descriptor_is_yaw_invariant_and_tells_places_apart(place_maps):
     desc = get_descriptor("pse-match")
     da, db = desc.describe(a), desc.describe(b)
     d_other = desc.distance(da, db)[0]
+    assert isinstance(da.extra, YawProfiles)  # yaw from the cached FFTs = yaw from plain profiles
+    assert desc.distance(da, db)[1] == relative_yaw(np.array(da.extra), np.array(db.extra))
     assert desc.distance(desc.describe(a2), da)[0] < d_other  # same place, other pass, 2 m on
     for deg in (17.0, 95.0, 200.0, 333.0):
         T = geometry.make(geometry.rot_z(np.radians(deg)), np.zeros(3))  # the sensor turned by -deg

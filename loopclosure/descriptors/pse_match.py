@@ -9,7 +9,8 @@ projects each static attribute onto its spherical grid and runs the network.
   about its vertical axis, so Euclidean distance compares places whatever the heading.
 - extra: (2, n) float32 azimuth profiles (column means of the structure and object proximity
   grids), from which `distance` estimates the relative yaw by circular cross-correlation, as an
-  initial guess for verification.
+  initial guess for verification. A read-only `YawProfiles` array that carries its FFT, so each
+  description is transformed once, not once per comparison.
 The weights ship with the package (loopclosure/weights/pse_match.pt), see `pse-slam train`.
 """
 from __future__ import annotations
@@ -95,13 +96,13 @@ class PSEMatch:
         if int(static.sum()) < self.min_points:
             logger.debug("pse-match: %d static points < %d, empty description", static.sum(), self.min_points)
             zero = np.zeros(self.cfg.dim, dtype=np.float32)
-            return Description(zero, zero, np.zeros((2, self.cfg.grid), np.float32))
+            return Description(zero, zero, yaw_profiles(np.zeros((2, self.cfg.grid), np.float32)))
         grids = spherical_projection(local_map.points, attributes, n=self.cfg.grid, max_range=self.cfg.max_range,
                                      zoom=self.cfg.zoom)
         vector = self.describe_grids(grids[None])[0].astype(np.float32)
         rows = [STATIC_ATTRIBUTES.index(STRUCTURE), STATIC_ATTRIBUTES.index(OBJECT)]
         profile = grids[rows, PROXIMITY].mean(axis=1).astype(np.float32)  # (2, n) mean over rows
-        return Description(vector, vector, profile)
+        return Description(vector, vector, yaw_profiles(profile))
 
     def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
         if not query.vector.any() or not match.vector.any():
@@ -109,17 +110,47 @@ class PSEMatch:
         return float(np.linalg.norm(query.vector - match.vector)), relative_yaw(query.extra, match.extra)
 
 
+class YawProfiles(np.ndarray):
+    """(C, n) azimuth profiles carrying the FFT of their zero-mean rows for `relative_yaw` (made
+    by `yaw_profiles`). Read-only, so the FFT cannot go stale; views, copies, arithmetic results
+    and arrays read back from disk or a pickle carry none and are transformed per call."""
+
+    _yaw_fft: np.ndarray | None = None  # (C, n // 2 + 1) complex
+    _yaw_cached = False  # True once _yaw_fft is set (None then means flat rows: no yaw)
+
+
+def yaw_profiles(profile: np.ndarray) -> YawProfiles:
+    """A read-only copy of (C, n) `profile` with its FFT computed once."""
+    out = np.array(profile, copy=True).view(YawProfiles)
+    out._yaw_fft, out._yaw_cached = _zero_mean_fft(out), True
+    out.flags.writeable = False
+    return out
+
+
+def _zero_mean_fft(profile: np.ndarray) -> np.ndarray | None:
+    """rfft of the rows less their means, None when every row is constant: from the cache of a
+    `YawProfiles` (read-only, so still valid), else computed."""
+    if getattr(profile, "_yaw_cached", False) and not profile.flags.writeable:
+        return profile._yaw_fft
+    p = np.asarray(profile)
+    centred = p - p.mean(axis=1, keepdims=True)
+    return np.fft.rfft(centred, axis=1) if centred.any() else None
+
+
 def relative_yaw(query_profile: np.ndarray, match_profile: np.ndarray) -> float | None:
-    """Yaw (rad) of the query sensor in the match sensor frame from (C, n) azimuth profiles.
+    """Yaw (rad) of the query sensor in the match sensor frame from (C, n) azimuth profiles
+    (plain arrays or `YawProfiles`, which skip the forward FFTs; the result is the same).
 
     A sensor turned by +psi sees at column i what the other sees at column i + k, k = psi n / 2 pi:
     the k maximising the circular cross-correlation sum_i q[i] m[i + k] (FFT) gives psi.
     """
-    q = query_profile - query_profile.mean(axis=1, keepdims=True)
-    m = match_profile - match_profile.mean(axis=1, keepdims=True)
-    if not q.any() or not m.any():
+    q = _zero_mean_fft(query_profile)
+    if q is None:
         return None
-    n = q.shape[1]
-    corr = np.fft.irfft(np.conj(np.fft.rfft(q, axis=1)) * np.fft.rfft(m, axis=1), n=n, axis=1).sum(axis=0)
+    m = _zero_mean_fft(match_profile)
+    if m is None:
+        return None
+    n = np.shape(query_profile)[1]
+    corr = np.fft.irfft(np.conj(q) * m, n=n, axis=1).sum(axis=0)
     k = int(np.argmax(corr))
     return float(np.angle(np.exp(2j * np.pi * k / n)))

@@ -122,6 +122,7 @@ class KittiDataset:
         # KITTI's Tr is orthonormal only to ~1e-7: a true inverse (as kiss-icp) makes the round trip exact.
         self.Tr_inv = np.linalg.inv(self.Tr)
         self._stamps = self._read_times(self.seq_dir / "times.txt")
+        self.stamps_source = self.seq_dir / ("times.txt" if self._stamps is not None else "velodyne")
         self.gt_poses = self._read_gt()
         self.azimuth_times = _declares_distortion(self.seq_dir / "world.json")
 

@@ -116,7 +116,22 @@ class RosbagDataset:
             self._index.append((t_ns, _header_stamp_ns(raw, self._reader.is2) or t_ns, rank))
         if not self._index:
             raise DataError(self.path, f"topic {self.topic} has no messages")
+        self.stamps_source = f"{self.path} [{self.topic}]"
+        self.ends_early_s = self._check_coverage()
         log.info("%s: %d PointCloud2 messages on %s", self.path, len(self._index), self.topic)
+
+    def _check_coverage(self) -> float:
+        """Seconds between this topic's last message and the end of the bag (logged when the
+        topic stops well before the bag does, e.g. a driver that died half-way)."""
+        last_ns = self._index[-1][0]
+        end_ns = int(getattr(self._reader, "end_time", last_ns) or last_ns)
+        gap = max(0.0, (end_ns - last_ns) / 1e9)
+        stamps = np.array([t for t, _, _ in self._index], dtype=np.float64) / 1e9
+        period = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.0
+        if period > 0 and gap > 10 * period:
+            log.warning("%s: topic %s stops %.1f s before the bag ends (%d messages); only those are used",
+                        self.path, self.topic, gap, len(self._index))
+        return gap
 
     def _choose_topic(self, topic: str | None) -> str:
         clouds = sorted(t for t, info in self._reader.topics.items() if info.msgtype == POINTCLOUD2)
@@ -139,7 +154,10 @@ class RosbagDataset:
         found = list(self._reader.messages(connections=self._connections, start=t_ns, stop=t_ns + 1))
         conn, _, raw = found[rank]
         source = f"{self.path} [{self.topic} #{index}]"
-        msg = self._reader.deserialize(raw, conn.msgtype)
+        try:
+            msg = self._reader.deserialize(raw, conn.msgtype)
+        except Exception as exc:  # rosbags raises several types for a corrupt message
+            raise BadScanError(source, f"cannot decode the message ({exc})") from exc
         xyz, times = pointcloud2_arrays(msg, source)
         points, keep = check_points(xyz, source)
         timestamps = None if times is None else normalise_times(times[keep])

@@ -2,17 +2,38 @@
 
 `simulate(out, seed)` writes OUT/sequences/00/{velodyne,labels,calib.txt,times.txt,world.json} and
 OUT/poses/00.txt (left-camera frame, as KITTI) and returns the sequence folder.
+
+SimParams.world picks the world: the town (default), or one of the perceptual-aliasing worlds of
+aliasing.py (repeated blocks, long plain corridors, an open car park); each of those fills in its own
+defaults (WORLD_PRESETS) for the fields not given.
 """
 from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
 log = logging.getLogger(__name__)
+
+WorldKind = Literal["town", "repeated", "corridor", "car_park"]
+# Defaults of the aliasing worlds (aliasing.py), used for the fields a SimParams(world=...) does not set.
+WORLD_PRESETS: dict[str, dict[str, Any]] = {
+    # 4 x 4 blocks of one size (one block drawn from [block_min_m, block_max_m])
+    "repeated": {"block_min_m": 58.0, "block_max_m": 58.0},
+    # 2 x 2 blocks, each 150-170 m long and CORRIDOR_DEPTH_M deep, walled in at one height; flat, bare; the
+    # shorter walk (3 explore edges, 1-edge revisits) keeps an opposite-direction revisit inside 1200 scans
+    "corridor": {"blocks_x": 2, "blocks_y": 2, "block_min_m": 150.0, "block_max_m": 170.0, "explore_edges": 3,
+                 "revisit_edges": 1, "terrain_amplitude_m": 0.0, "margin_trees": 0, "building_min_height_m": 10.0,
+                 "building_max_height_m": 10.0, "pole_spacing_m": 120.0, "sign_probability": 0.0,
+                 "street_tree_probability": 0.0, "parking_side_probability": 0.0},
+    # 3 x 5 blocks of parking rows between 7 m aisles; poles every ~pole_spacing_m; slower, tighter turns
+    "car_park": {"blocks_x": 3, "blocks_y": 5, "block_min_m": 52.0, "block_max_m": 52.0, "road_width_m": 7.0,
+                 "terrain_amplitude_m": 0.0, "margin_trees": 0, "pole_spacing_m": 26.0, "speed_mps": 6.0,
+                 "corner_radius_m": 7.0},
+}
 
 
 class SimParams(BaseModel):
@@ -20,6 +41,9 @@ class SimParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    # world: the town, or an aliasing world (see WORLD_PRESETS; a model_copy(update=...) applies no preset)
+    world: WorldKind = "town"
+    repeat_jitter: float = Field(0.0, ge=0.0, le=1.0)  # repeated: fraction of lots that differ per block
     # town
     blocks_x: int = Field(4, ge=1)
     blocks_y: int = Field(4, ge=1)
@@ -72,6 +96,22 @@ class SimParams(BaseModel):
     scan_rate_hz: float = Field(10.0, gt=0.0)
     motion_distortion: bool = True
 
+    @model_validator(mode="before")
+    @classmethod
+    def _world_preset(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("world", "town") in WORLD_PRESETS:
+            return {**WORLD_PRESETS[data["world"]], **data}
+        return data
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler) -> dict:
+        """Leave out the world fields at their defaults, so a town's dump (world.json) is as before they came."""
+        d = handler(self)
+        for k in ("world", "repeat_jitter"):
+            if getattr(self, k) == type(self).model_fields[k].default:
+                d.pop(k, None)
+        return d
+
 
 def simulate(output_dir: Path, seed: int = 0, *, num_scans: int | None = None, params: SimParams | None = None,
              progress: Callable[[int, int], None] | None = None) -> Path:
@@ -113,4 +153,4 @@ def simulate(output_dir: Path, seed: int = 0, *, num_scans: int | None = None, p
     return writer.sequence_dir
 
 
-__all__ = ["SimParams", "simulate"]
+__all__ = ["SimParams", "WORLD_PRESETS", "WorldKind", "simulate"]

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from slam.simulation.mesh import (BUILDING, CAR, FENCE, POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUNK,
+from slam.simulation.mesh import (BUILDING, CAR, FENCE, PARKING, POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUNK,
                                   VEGETATION, Mesh)
 
 if TYPE_CHECKING:
@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 # Reflectivity per class (0..1) so that intensity carries a little semantic signal, as in real scans.
 REFLECTIVITY = {ROAD: 0.22, SIDEWALK: 0.3, TERRAIN: 0.28, BUILDING: 0.35, FENCE: 0.3, VEGETATION: 0.18,
-                TRUNK: 0.25, POLE: 0.45, SIGN: 0.9, CAR: 0.5}
+                TRUNK: 0.25, POLE: 0.45, SIGN: 0.9, CAR: 0.5, PARKING: 0.24}
 
 
 @dataclass

@@ -149,8 +149,9 @@ def draw_parked_car(rng: np.random.Generator, heading: float) -> tuple[float, fl
     return length, width, heading + np.pi * (rng.random() < 0.5) + rng.normal(0, 0.03)
 
 
-def _street_sides(grid: StreetGrid):
-    """(origin on the centreline, unit direction, outward unit normal, length) of every sidewalk segment."""
+def street_sides(grid: StreetGrid):
+    """(axis, side, origin on the centreline, unit direction, outward unit normal, length) of every
+    sidewalk segment: axis 0 for streets along y, 1 along x; side -1 or +1 of the centreline."""
     inset = grid.road_half + grid.sidewalk
     for axis, (along, across) in enumerate(((grid.ys, grid.xs), (grid.xs, grid.ys))):
         u = np.array([0.0, 1.0]) if axis == 0 else np.array([1.0, 0.0])
@@ -158,41 +159,49 @@ def _street_sides(grid: StreetGrid):
             for lo, hi in zip(along[:-1], along[1:]):
                 o = np.array([c, lo + inset]) if axis == 0 else np.array([lo + inset, c])
                 for sgn in (-1.0, 1.0):
-                    yield o, u, sgn * u[::-1], hi - lo - 2 * inset
+                    yield axis, sgn, o, u, sgn * u[::-1], hi - lo - 2 * inset
+
+
+def furnish_side(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams, rng: np.random.Generator,
+                 o: np.ndarray, u: np.ndarray, n: np.ndarray, length: float, slots: list) -> None:
+    """Street lights, signs, street trees and parked-car slots (appended to slots) along one sidewalk segment."""
+    rh = grid.road_half
+
+    def at(a: float, lat: float) -> tuple[float, float, float]:
+        x, y = o + a * u + lat * n
+        return x, y, float(terrain.height(x, y))
+
+    a = rng.uniform(2.0, p.pole_spacing_m)
+    while a < length - 2.0:
+        add_street_light(b, rng, at(a, rh + 0.4), at(a, rh - 0.4)[:2], np.arctan2(n[1], n[0]))
+        a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
+    for a in (1.0, length - 1.0):
+        if rng.random() < p.sign_probability:
+            add_sign(b, rng, at(a, rh + 0.3), np.arctan2(u[1], u[0]))
+    if rng.random() < p.street_tree_probability:
+        a = rng.uniform(3.0, 8.0)
+        while a < length - 3.0:
+            add_tree(b, terrain, rng, *at(a, rh + 0.65 * grid.sidewalk)[:2])
+            a += rng.uniform(7.0, 14.0)
+    if rng.random() < p.parking_side_probability:
+        a = rng.uniform(6.0, 10.0)
+        while a < length - 6.0:
+            car_len, car_w, yaw = draw_parked_car(rng, np.arctan2(u[1], u[0]))
+            slots.append((*at(a + car_len / 2, rh - 1.1), yaw, car_len, car_w))
+            a += car_len + rng.uniform(0.8, 2.5)
 
 
 def add_street_furniture(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
                           rng: np.random.Generator) -> np.ndarray:
     """Street lights, signs, street trees along every sidewalk and trees in the margin; returns car slots (S,6)."""
-    rh, slots = grid.road_half, []
-    for o, u, n, length in _street_sides(grid):
-        def at(a: float, lat: float) -> tuple[float, float, float]:
-            x, y = o + a * u + lat * n
-            return x, y, float(terrain.height(x, y))
-
-        a = rng.uniform(2.0, p.pole_spacing_m)
-        while a < length - 2.0:
-            add_street_light(b, rng, at(a, rh + 0.4), at(a, rh - 0.4)[:2], np.arctan2(n[1], n[0]))
-            a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
-        for a in (1.0, length - 1.0):
-            if rng.random() < p.sign_probability:
-                add_sign(b, rng, at(a, rh + 0.3), np.arctan2(u[1], u[0]))
-        if rng.random() < p.street_tree_probability:
-            a = rng.uniform(3.0, 8.0)
-            while a < length - 3.0:
-                add_tree(b, terrain, rng, *at(a, rh + 0.65 * grid.sidewalk)[:2])
-                a += rng.uniform(7.0, 14.0)
-        if rng.random() < p.parking_side_probability:
-            a = rng.uniform(6.0, 10.0)
-            while a < length - 6.0:
-                car_len, car_w, yaw = draw_parked_car(rng, np.arctan2(u[1], u[0]))
-                slots.append((*at(a + car_len / 2, rh - 1.1), yaw, car_len, car_w))
-                a += car_len + rng.uniform(0.8, 2.5)
-    _add_margin_trees(b, grid, terrain, p, rng)
+    slots: list = []
+    for _, _, o, u, n, length in street_sides(grid):
+        furnish_side(b, grid, terrain, p, rng, o, u, n, length, slots)
+    add_margin_trees(b, grid, terrain, p, rng)
     return np.array(slots, dtype=float).reshape(-1, 6)
 
 
-def _add_margin_trees(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
+def add_margin_trees(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
                       rng: np.random.Generator) -> None:
     """Scattered trees in the open land around the town, off the roads."""
     m, keep_off = p.margin_m, grid.road_half + grid.sidewalk + 1.0

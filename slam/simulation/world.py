@@ -1,4 +1,5 @@
-"""Procedural town: street grid, terrain, buildings, street furniture, trees and parked-car slots.
+"""Procedural town: street grid, terrain, buildings, street furniture, trees and parked-car slots (or an
+aliasing world of aliasing.py: repeated blocks, corridors, a car park).
 
 World frame: metres, z up, streets axis-aligned; street centrelines at x = grid.xs[i] and y = grid.ys[j].
 Every triangle carries a SemanticKITTI class id and an instance id (0 for stuff, slot + 1 for cars).
@@ -38,7 +39,15 @@ class World:
 
 
 def build_world(params: SimParams, seed: int) -> World:
-    """The town for a seed: different seeds give different block sizes, buildings and furniture."""
+    """The town for a seed: different seeds give different block sizes, buildings and furniture; or, with
+    params.world other than "town", that aliasing world (aliasing.py)."""
+    if params.world != "town":
+        from slam.simulation.aliasing import build_aliasing_world
+
+        world = build_aliasing_world(params, seed)
+        log.info("%s world: %d static triangles, %d car slots", params.world, len(world.static.triangles),
+                 len(world.car_slots))
+        return world
     rng = np.random.default_rng([seed, 0])
     spans_x = rng.uniform(params.block_min_m, params.block_max_m, params.blocks_x) + params.road_width_m
     spans_y = rng.uniform(params.block_min_m, params.block_max_m, params.blocks_y) + params.road_width_m

@@ -1,0 +1,133 @@
+"""Loop consistency before a verified loop shapes the map, on top of the robust kernel.
+
+Two checks (config section `consistency`):
+1. Mahalanobis gate: the loop's measured relative pose must agree with the graph's current
+   estimate within the graph's uncertainty (the joint marginal of the two keyframes, so drift that
+   both share cancels) plus the loop's own (ICP's covariance and a floor for aliasing).
+2. Group check: graduated non-convexity (GTSAM's GncLMOptimizer, truncated least squares) over
+   every verified loop at once, odometry as known inliers; a loop it calls an outlier leaves the
+   graph, a loop the gate held back that it calls an inlier enters, unless the gate found it far
+   off (chi-square over `readmit_factor` times the bound).
+
+For testing, `inject_outliers` offers random wrong loops alongside the real ones.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.stats import chi2
+
+from slam import geometry
+from slam.config import ConsistencyConfig
+from slam.keyframes import Keyframe
+from slam.loop_closer import LoopRecord
+from slam.pose_graph import PoseGraph, sigmas_to_information
+from verification.types import VerificationResult
+
+logger = logging.getLogger(__name__)
+
+GATE_REASON = "inconsistent with the graph"
+GROUP_REASON = "disagrees with the other loops (GNC)"
+
+
+class LoopConsistency:
+    """Decides which verified loops enter the graph; keeps every loop it was offered."""
+
+    def __init__(self, config: ConsistencyConfig):
+        self.config = config
+        self.threshold = float(chi2.ppf(config.probability, 6))
+        self.floor = np.linalg.inv(sigmas_to_information(np.radians(config.loop_sigma_deg), config.loop_sigma_m))
+        self.offered: list[LoopRecord] = []  # every loop offered with both keyframes in the graph's frame
+        self.gated = self.group_rejected = self.readmitted = 0
+        self._rng = np.random.default_rng([config.inject_seed, 6])
+        self._real = self.injected = 0
+        self._keyframes_since_group = 0
+        self._new_since_group = 0
+
+    def covariance(self, rec: LoopRecord) -> np.ndarray:
+        """The loop's covariance in the checks: ICP's plus the aliasing floor."""
+        return np.linalg.inv(rec.result.information) + self.floor
+
+    def admit(self, graph: PoseGraph, rec: LoopRecord) -> bool:
+        """Record the offered loop; True if it passes the gate (or the gate is off)."""
+        self.offered.append(rec)
+        self._new_since_group += 1
+        if not rec.injected:
+            self._real += 1
+        if not self.config.enabled:
+            return True
+        rec.chi2 = graph.loop_chi2(rec.match, rec.query, rec.result.T_match_query, self.covariance(rec))
+        if rec.chi2 <= self.threshold:
+            return True
+        self.gated += 1
+        _reject(rec, f"{GATE_REASON} (chi2 {rec.chi2:.0f} > {self.threshold:.0f})")
+        logger.debug("loop %d->%d gated: chi2 %.1f", rec.query, rec.match, rec.chi2)
+        return False
+
+    def keyframe_done(self) -> bool:
+        """Count a keyframe; True when the group check is due."""
+        self._keyframes_since_group += 1
+        return (self.config.group_check != "none" and self._new_since_group > 0
+                and self._keyframes_since_group >= self.config.group_every_keyframes)
+
+    def group_check(self, graph: PoseGraph, insert, remove) -> None:
+        """GNC over every offered loop; insert(rec) / remove(rec) change the graph as it decides."""
+        self._keyframes_since_group = self._new_since_group = 0
+        if self.config.group_check == "none" or not self.offered:
+            return
+        loops = [(r.match, r.query, r.result.T_match_query, np.linalg.inv(self.covariance(r))) for r in self.offered]
+        weights = graph.gnc_weights(loops, self.config.probability)
+        for rec, w in zip(self.offered, weights):
+            inlier = w >= 0.5
+            if inlier and rec.handle is None and (rec.chi2 or 0.0) <= self.config.readmit_factor * self.threshold:
+                insert(rec)
+                rec.result.accepted = True
+                rec.result.reason = ("injected, " if rec.injected else "") + "accepted by the group check (GNC)"
+                self.readmitted += 1
+            elif not inlier and rec.handle is not None:
+                remove(rec)
+                _reject(rec, GROUP_REASON)
+                self.group_rejected += 1
+
+    def inject(self, kf: Keyframe, keyframes: list[Keyframe], exclusion: int, template: LoopRecord,
+               graph_pose=None) -> list[LoopRecord]:
+        """Wrong loops from `kf` to older keyframes, as many as keep the injected share of offered
+        loops at `inject_outliers`, with the confidence of the real loop `template`. Kind
+        `random`: any older keyframe, a pose within inject_max_m at any yaw. Kind `slide` (needs
+        graph_pose(id) -> (4,4)): an older keyframe within 2 inject_max_m in the graph, its
+        graph pose slid 1 to inject_max_m forward or back."""
+        cfg = self.config
+        f = cfg.inject_outliers
+        older = [k for k in keyframes if k.id <= kf.id - exclusion]
+        if cfg.inject_kind == "slide" and graph_pose is not None and older:
+            here = graph_pose(kf.id)[:3, 3]
+            older = [k for k in older if np.linalg.norm(graph_pose(k.id)[:3, 3] - here) < 2 * cfg.inject_max_m]
+        records = []
+        while f > 0 and older and self.injected < f / (1 - f) * self._real:
+            match = older[int(self._rng.integers(len(older)))]
+            if cfg.inject_kind == "slide" and graph_pose is not None:
+                slide = self._rng.uniform(1.0, cfg.inject_max_m) * self._rng.choice([-1.0, 1.0])
+                T = geometry.inv(graph_pose(match.id)) @ graph_pose(kf.id) @ geometry.make(t=[slide, 0.0, 0.0])
+            else:
+                r = cfg.inject_max_m
+                t = np.r_[self._rng.uniform(-r, r, 2), self._rng.uniform(-1, 1)]
+                T = geometry.make(geometry.rot_z(self._rng.uniform(-np.pi, np.pi)), t)
+            result = VerificationResult(True, T, template.result.information.copy(), np.nan, np.nan, np.nan,
+                                        "injected", initial_guess="injected")
+            records.append(LoopRecord(kf.id, match.id, kf.scan, match.scan, np.nan, result, injected=True))
+            self.injected += 1
+        return records
+
+    def summary(self) -> dict:
+        offered_injected = [r for r in self.offered if r.injected]
+        return {"gate_threshold_chi2": self.threshold, "offered": len(self.offered), "gated": self.gated,
+                "group_check": self.config.group_check, "group_rejected": self.group_rejected,
+                "readmitted_by_group": self.readmitted, "injected": len(offered_injected),
+                "injected_in_graph": sum(r.handle is not None for r in offered_injected),
+                "real_out_of_graph": sum(r.handle is None for r in self.offered if not r.injected)}
+
+
+def _reject(rec: LoopRecord, reason: str) -> None:
+    rec.result.accepted = False
+    rec.result.reason = ("injected, " if rec.injected else "") + reason
