@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from loopclosure.descriptors.base import Description
-from loopclosure.descriptors.pse_match import relative_yaw
+from loopclosure.descriptors.pse_match import relative_yaw, yaw_profiles
 from loopclosure.index import DescriptorIndex
 from slam import geometry
 from slam.config import SlamConfig
@@ -90,7 +90,8 @@ class _Codes:
         v = code + self.noise * self.rng.normal(size=self.dim)
         v = (v / np.linalg.norm(v)).astype(np.float32)
         shift = int(round(geometry.yaw_of(T) / (2 * np.pi) * 60))
-        return Description(v, v, np.roll(profile, shift, axis=1).astype(np.float32))
+        # as describe() returns them: the profile FFT computed once (pse_match.yaw_profiles)
+        return Description(v, v, yaw_profiles(np.roll(profile, shift, axis=1).astype(np.float32)))
 
 
 def _rss_mb() -> float:
