@@ -161,6 +161,8 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
         check_compatible(session, config.loop_closure.descriptor)
     if resume and output is None:
         raise SlamError("--resume needs the results folder of the interrupted run (-o)")
+    # the pipeline first: a bad descriptor or config fails before any results folder exists
+    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session)
     folder = results_dir(output, dataset.name)
     gt = dataset.gt_poses
     anchor = gt[0] if gt is not None else np.eye(4)
@@ -168,7 +170,6 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     if done is None:
         (folder / "config.yaml").write_text(dump_config(config))
     writer = ResultsWriter(folder, dataset.to_gt_frame, anchor, resume=done is not None)
-    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session)
     stamps = _stamps(dataset, config.data.scan_rate_hz)
     show = get_viewer(config.viewer, viewer, save_rrd)  # chosen once: NullViewer unless asked for
     show.start(None if gt is None else geometry.inv(gt[0]) @ gt)
