@@ -163,6 +163,9 @@ class VerificationConfig(Section):
                                      "effective number of independent points (the raw Hessian is overconfident)")
     min_information: float = Field(1.0, gt=0, description="eigenvalue floor of the loop information")
     max_information: float = Field(1e5, gt=0, description="eigenvalue cap of the loop information (~3 mm, 0.2 deg)")
+    min_information_ratio: float = Field(0.003, ge=0, le=1, description="reject if the loop's translation "
+                                         "information is this ill-conditioned (smallest / largest eigenvalue): ICP "
+                                         "cannot fix one direction (corridor, a row of identical cars)")
     max_correction_m: float | None = Field(None, description="reject if ICP moved this far from its guess")
     max_correction_deg: float | None = None
 

@@ -134,3 +134,25 @@ def test_guesses_skip_descriptor_starts_that_repeat_the_graph():
     far = make(rot_z(0.02), [6.0, 0.0, 0.0])
     assert [n for n, _ in initial_guesses(far, yaw=0.0)] == ["graph", "descriptor"]
     assert [n for n, _ in initial_guesses(near, yaw=np.pi)] == ["graph", "graph+yaw", "descriptor"]
+
+
+def test_degenerate_registration_is_rejected():
+    """Two long parallel walls and a floor: ICP cannot fix the position along them, so a loop
+    there is rejected as degenerate, not trusted; the same walls with cross walls pass."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-40, 40, 20000)
+    corridor = np.c_[x, np.where(rng.random(20000) < 0.5, -3.0, 3.0), rng.uniform(0, 4, 20000)]
+    floor = np.c_[rng.uniform(-40, 40, 8000), rng.uniform(-3, 3, 8000), np.zeros(8000)]
+    walls = np.r_[corridor, floor] + rng.normal(0, 0.01, (28000, 3))
+    cross = np.c_[np.where(rng.random(6000) < 0.5, -10.0, 12.0), rng.uniform(-3, 3, 6000), rng.uniform(0, 4, 6000)]
+    T = make(rot_z(0.02), [0.5, 0.2, 0.0])
+    for points, degenerate in ((walls, True), (np.r_[walls, cross], False)):
+        query, match = LocalMap((points - T[:3, 3]) @ T[:3, :3]), LocalMap(points)  # T_match_query = T
+        from slam.config import VerificationConfig
+        defaults = VerificationConfig()  # the information scale and clip the ratio is measured with
+        res = get_verifier(defaults, min_structure_fitness=0.0).verify(query, match, initial_guesses(T))
+        assert defaults.min_information_ratio > 0
+        assert res.reason.startswith("degenerate") == degenerate, res.reason
+        off = get_verifier(defaults, min_information_ratio=0.0, min_structure_fitness=0.0).verify(
+            query, match, initial_guesses(T))
+        assert off.accepted, off.reason

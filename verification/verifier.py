@@ -26,6 +26,10 @@ class Verifier:
         order); raw Hessians of 30k points are far too confident. 1e4 ~ 1 cm / 0.6 deg sigma.
     max_correction_m, max_correction_deg: reject when ICP moved farther than this from the guess
         it started from (None: no limit).
+    min_information_ratio: reject when the translation block of the information (as returned:
+        scaled and clipped) is this badly conditioned (smallest / largest eigenvalue): ICP cannot
+        fix one direction (a corridor, a row of identical cars), so the loop may be off along it
+        by a whole repeat (0: off).
     require_converged: reject when small_gicp did not report convergence.
     stop_on_accept: stop trying guesses at the first one that passes every gate.
     """
@@ -39,6 +43,7 @@ class Verifier:
         max_information: float = 1e4,
         max_correction_m: float | None = None,
         max_correction_deg: float | None = None,
+        min_information_ratio: float = 0.0,
         require_converged: bool = True,
         stop_on_accept: bool = True,
         cache_size: int = 16,
@@ -50,6 +55,7 @@ class Verifier:
         self.max_information = max_information
         self.max_correction_m = max_correction_m
         self.max_correction_deg = max_correction_deg
+        self.min_information_ratio = min_information_ratio
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
@@ -88,6 +94,11 @@ class Verifier:
             return False, f"correction {dt:.2f} m > {self.max_correction_m:g} m"
         if self.max_correction_deg is not None and dr > self.max_correction_deg:
             return False, f"correction {dr:.1f} deg > {self.max_correction_deg:g} deg"
+        if self.min_information_ratio > 0:
+            w = np.linalg.eigvalsh(self.information(out)[3:, 3:])
+            ratio = w[0] / w[-1] if w[-1] > 0 else 0.0
+            if ratio < self.min_information_ratio:
+                return False, f"degenerate: translation information ratio {ratio:.4f} < {self.min_information_ratio:g}"
         return True, "accepted"
 
     def verify(self, query_map: LocalMap, match_map: LocalMap, guesses: list[tuple[str, np.ndarray]],
