@@ -33,7 +33,7 @@ from slam.datasets.poses_io import read_kitti_poses  # noqa: E402
 from slam.evaluation import ate  # noqa: E402
 from slam.keyframes import Keyframe, KeyframeSelector  # noqa: E402
 from slam.loop_closer import LoopRecord  # noqa: E402
-from slam.outputs import information_from_row  # noqa: E402
+from slam.outputs import information_from_row, loop_pose_from_row  # noqa: E402
 from slam.pose_graph import PoseGraph, odometry_information  # noqa: E402
 from verification.types import VerificationResult  # noqa: E402
 
@@ -53,8 +53,8 @@ def load_run(results: Path, dataset):
                 raise SystemExit(f"{results / 'loops.csv'}: no information column (a run older than this benchmark)")
             if row["verified"] != "1" or row["reason"].startswith("injected"):
                 continue
-            T = geometry.from_xyz_quat(np.array([float(row[k]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw")]))
-            loops.append((int(row["query"]), int(row["match"]), T, information_from_row(row["information"])))
+            loops.append((int(row["query"]), int(row["match"]), loop_pose_from_row(row),
+                          information_from_row(row["information"])))
     return config, odom, loops
 
 

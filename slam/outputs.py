@@ -145,6 +145,11 @@ def _loop_row(rec: LoopRecord) -> list:
             " ".join(f"{v:.6g}" for v in np.asarray(r.information)[_TRIU])]
 
 
+def loop_pose_from_row(row: dict) -> np.ndarray:
+    """The (4,4) measured T_match_query of a loops.csv row (a csv.DictReader dict)."""
+    return geometry.from_xyz_quat(np.array([float(row[k]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw")]))
+
+
 def information_from_row(text: str) -> np.ndarray:
     """The (6,6) loop information of a loops.csv `information` cell (upper triangle, row-major)."""
     values = np.array(text.split(), dtype=float)

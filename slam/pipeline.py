@@ -125,11 +125,8 @@ class SlamPipeline:
         self._jumped |= bool(jump)
         T_odom = np.asarray(T_odom, dtype=float)
         points, times = frame.points, self._sweep_times(frame)
-        if times is not None and self.config.data.deskew and self.odom_poses and len(times) == len(points):
-            if self._deskewer is None:
-                self._deskewer = Deskewer(self.config.odometry.max_num_threads)
-            with self.timer("deskew"):
-                points = self._deskewer.to_mid_sweep(points, times, geometry.inv(self.odom_poses[-1]) @ T_odom)
+        if self.odom_poses:
+            points = self._deskew(points, times, geometry.inv(self.odom_poses[-1]) @ T_odom)
         self.last_points = points
         return self._add(index, stamp, T_odom, points, frame.labels, sigma)
 
@@ -139,15 +136,21 @@ class SlamPipeline:
         KISS-ICP's threshold `sigma` (NaN: unknown, the external-odometry default)."""
         T_odom = np.asarray(T_odom, dtype=float)
         points, times = frame.points, self._sweep_times(frame)
-        if times is not None and self.config.data.deskew and len(times) == len(points):
-            delta = geometry.inv(self.odom_poses[-2]) @ self.odom_poses[-1] if len(self.odom_poses) > 1 else np.eye(4)
-            if self._deskewer is None:
-                self._deskewer = Deskewer(self.config.odometry.max_num_threads)
-            with self.timer("deskew"):
-                points = self._deskewer.to_mid_sweep(points, times, delta)
+        delta = geometry.inv(self.odom_poses[-2]) @ self.odom_poses[-1] if len(self.odom_poses) > 1 else np.eye(4)
+        points = self._deskew(points, times, delta)
         self.last_points = points
         sigma = self.config.odometry.external.sigma_m if not np.isfinite(sigma) else float(sigma)
         return self._add(index, stamp, T_odom, points, frame.labels, sigma)
+
+    def _deskew(self, points: np.ndarray, times: np.ndarray | None, delta: np.ndarray) -> np.ndarray:
+        """The sweep moved to mid-sweep with the motion `delta` over it, when it has per-point
+        times and `data.deskew` is on (else as given)."""
+        if times is None or not self.config.data.deskew or len(times) != len(points):
+            return points
+        if self._deskewer is None:
+            self._deskewer = Deskewer(self.config.odometry.max_num_threads)
+        with self.timer("deskew"):
+            return self._deskewer.to_mid_sweep(points, times, delta)
 
     def continue_odometry(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
         """Go on with KISS-ICP after scans fed with `process_pose` (a resumed run): scans are the

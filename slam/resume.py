@@ -19,7 +19,7 @@ import numpy as np
 
 from slam import geometry
 from slam.errors import ConfigError, DataError, SlamError
-from slam.outputs import information_from_row
+from slam.outputs import information_from_row, loop_pose_from_row
 from verification.types import VerificationResult
 
 logger = logging.getLogger(__name__)
@@ -63,7 +63,7 @@ def load_resume(folder: Path, config_text: str, from_gt_frame, anchor: np.ndarra
                 continue  # planted for testing, planted again
             try:
                 key = (int(row["query"]), int(row["match"]))
-                T = geometry.from_xyz_quat(np.array([float(row[k]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw")]))
+                T = loop_pose_from_row(row)
                 info = information_from_row(row["information"])
                 verified = row["verified"] == "1"
                 values = [float(row[k]) for k in ("fitness", "rmse", "overlap")]

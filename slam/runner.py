@@ -94,10 +94,10 @@ class _Run:
             result = pipeline.replay_scan(i, frame, stamp, T_done, sigma_done)
             self.recent.append((pipeline.last_points, T_done))
         elif self.odometry is None:
-            result = pipeline.process_scan(i, frame, float(self.stamps[i]))
+            result = pipeline.process_scan(i, frame, stamp)
         else:
             cov = None if self.odometry.covariances is None else self.odometry.covariances[i]
-            result = pipeline.process_pose(i, frame, float(self.stamps[i]), self.odom_poses[i], cov,
+            result = pipeline.process_pose(i, frame, stamp, self.odom_poses[i], cov,
                                            jump=i in self.jump_scans)
         for T in pipeline.odom_poses[before:]:  # leading skipped scans get the first pose
             self.writer.write_odometry(T, pipeline.last_sigma)
