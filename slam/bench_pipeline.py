@@ -17,10 +17,10 @@ import numpy as np
 
 from slam.config import SlamConfig
 from slam.errors import BadScanError
-from slam.pipeline import SlamPipeline, resolve_azimuth_times
+from slam.pipeline import SlamPipeline, resolve_azimuth_times, sweep_times
 from slam.timing import StageTimer
 
-FRAME_STAGES = ("read", "odometry", "deskew", "local_map")
+FRAME_STAGES = ("read", "odometry", "odometry_wait", "deskew", "local_map")
 # (stage, parent): sub-stages are inside their parent's time and are not added to totals
 SUB_STAGES = {"semantics": "descriptor", "projection": "descriptor", "network": "descriptor",
               "local_map_build": "local_map"}
@@ -47,9 +47,11 @@ class FrameTimer(StageTimer):
         try:
             yield
         finally:
-            dt = time.perf_counter() - start
-            self.samples[stage].append(dt)
-            self.records.append((stage, self.frame, self.keyframe, dt))
+            self.add(stage, time.perf_counter() - start)
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.samples[stage].append(seconds)
+        self.records.append((stage, self.frame, self.keyframe, seconds))
 
 
 def _timed(fn, timer: FrameTimer, stage: str):
@@ -89,24 +91,27 @@ def _stats(ms: np.ndarray) -> dict:
             "mean_ms": float(ms.mean()), "total_s": float(ms.sum() / 1e3)}
 
 
-def stage_report(timer: FrameTimer, num_frames: int) -> dict:
+def stage_report(timer: FrameTimer, num_frames: int, parallel: tuple[str, ...] = ()) -> dict:
     """Per stage: `per` (frame or keyframe), stats over per-frame / per-keyframe sums (ms), the
-    mean per frame (ms) and share of the top-level total; plus totals per frame and per keyframe."""
-    recs = timer.records
+    mean per frame (ms) and share of the top-level total; plus totals per frame and per keyframe.
+    parallel: stages timed in another process (background odometry), beside the others: they
+    get no share and are left out of the totals (their wait, `odometry_wait`, is in)."""
+    recs = [r for r in timer.records if r[0] not in parallel]
     num_kf = max(timer.keyframe + 1, 1)
     top_total = sum(dt for s, _, _, dt in recs if s not in SUB_STAGES)
     stages, per_call = {}, timer.summary()
-    for stage in dict.fromkeys(s for s, _, _, _ in recs):
+    for stage in dict.fromkeys(s for s, _, _, _ in timer.records):
         per_frame = stage in FRAME_STAGES
         sums = np.zeros(num_frames if per_frame else num_kf)
-        for s, f, k, dt in recs:
+        for s, f, k, dt in timer.records:
             if s == stage:
                 sums[min(f, num_frames - 1) if per_frame else max(k, 0)] += dt * 1e3
         total = sums.sum() / 1e3
         stages[stage] = {"per": "frame" if per_frame else "keyframe", **_stats(sums),
                          "calls": len(timer.samples[stage]), "per_call": per_call[stage],
                          "ms_per_frame": float(sums.sum() / num_frames),
-                         "share": float(total / top_total) if top_total and stage not in SUB_STAGES else None,
+                         "share": (float(total / top_total) if top_total and stage not in SUB_STAGES
+                                   and stage not in parallel else None),
                          "inside": SUB_STAGES.get(stage)}
     frame_tot, kf_tot = np.zeros(num_frames), np.zeros(num_kf)
     for s, f, k, dt in recs:
@@ -115,7 +120,8 @@ def stage_report(timer: FrameTimer, num_frames: int) -> dict:
         if s in LOOP_STAGES or s == "local_map_build":
             kf_tot[max(k, 0)] += dt * 1e3
     loop_s = sum(stages[s]["total_s"] for s in (*LOOP_STAGES, "local_map_build") if s in stages)
-    odom_s = stages["odometry"]["total_s"] if "odometry" in stages else 0.0
+    odom_stage = "odometry_wait" if "odometry" in parallel else "odometry"
+    odom_s = stages[odom_stage]["total_s"] if odom_stage in stages else 0.0
     return {"stages": stages, "frame_total": _stats(frame_tot), "keyframe_loop_closing": _stats(kf_tot),
             "timed_total_s": top_total,
             # loop closing = keyframe map build + descriptor + retrieval + verification + graph update
@@ -123,39 +129,91 @@ def stage_report(timer: FrameTimer, num_frames: int) -> dict:
             "odometry_share": odom_s / top_total if top_total else None}
 
 
-def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None) -> dict:
-    """Run the SLAM loop over the first `num_scans` scans of `dataset` with per-stage timing.
-    progress(done, total) is called after each scan. Returns the JSON-ready report."""
+def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: FrameTimer | None,
+           progress=None) -> None:
+    """Feed scans 0..n-1 as `pse-slam run` does: read, submit to KISS-ICP, and complete each scan
+    once `odometry.max_ahead` more are in flight (at once without background odometry)."""
+    ahead = pipeline.config.odometry.max_ahead if pipeline.background_odometry else 0
+    pending: list = []
+    timer = timer or FrameTimer()
+    for i in range(n + ahead + 1):
+        if i < n:
+            timer.frame = i
+            try:
+                with timer("read"):
+                    frame = dataset[i]
+                pipeline.submit_scan(frame)
+            except BadScanError:
+                frame = None
+            pending.append((i, frame))
+        while pending and (len(pending) > ahead or i >= n):
+            j, frame = pending.pop(0)
+            timer.frame = j
+            if frame is None:
+                pipeline.skip_scan(j)
+            else:
+                pipeline.complete_scan(j, frame, float(stamps[j]))
+            if progress is not None:
+                progress(j + 1, n)
+
+
+def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None) -> dict:
+    """KISS-ICP alone (read + deskew + register, in this process), the reference for what loop
+    closure adds: wall time and scans per second."""
+    from slam.odometry import KissOdometry
+
+    n = len(dataset) if num_scans is None else min(num_scans, len(dataset))
+    odometry = KissOdometry(config.data, config.odometry)
+    azimuth = resolve_azimuth_times(config, dataset)
+    start = time.perf_counter()
+    for i in range(n):
+        try:
+            frame = dataset[i]
+        except BadScanError:
+            continue
+        odometry.register(frame.points, sweep_times(frame, azimuth))
+        if progress is not None:
+            progress(i + 1, n)
+    wall = time.perf_counter() - start
+    return {"num_scans": n, "wall_s": wall, "fps": n / wall}
+
+
+def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None,
+                   baseline: bool = True) -> dict:
+    """Run the SLAM loop over the first `num_scans` scans of `dataset` with per-stage timing,
+    KISS-ICP in a worker process when `odometry.background` (as `pse-slam run`); with `baseline`,
+    KISS-ICP alone on the same scans first (`odometry_baseline`), and what loop closure adds to
+    it. progress(done, total) is called after each scan. Returns the JSON-ready report."""
     from slam.evaluation import evaluate_trajectories
 
     n = len(dataset) if num_scans is None else min(num_scans, len(dataset))
-    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset))
+    reference = odometry_baseline(dataset, config, n, progress) if baseline else None
+    background = config.odometry.background
+    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), background_odometry=background)
     timer = FrameTimer()
     stamps = dataset.stamps()
     if stamps is None or len(stamps) < n:
         stamps = np.arange(len(dataset)) / config.data.scan_rate_hz
     start = time.perf_counter()
-    with instrumented(pipeline, timer):
-        for i in range(n):
-            timer.frame = i
-            try:
-                with timer("read"):
-                    frame = dataset[i]
-            except BadScanError:
-                pipeline.skip_scan(i)
-                continue
-            pipeline.process_scan(i, frame, float(stamps[i]))
-            if progress is not None:
-                progress(i + 1, n)
-        timer.frame = n - 1
-        pipeline.finish()
+    try:
+        with instrumented(pipeline, timer):
+            _drive(pipeline, dataset, n, stamps, timer, progress)
+            timer.frame = n - 1
+            pipeline.finish()
+    finally:
+        pipeline.close()
     wall = time.perf_counter() - start
     report = {"num_scans": n, "num_keyframes": len(pipeline.keyframes), "wall_s": wall, "fps": n / wall,
+              "background_odometry": background,
               "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
               "loops_verified": len(pipeline.loops),
               "loops_accepted": sum(r.result.accepted for r in pipeline.loops),
               "descriptor": config.loop_closure.descriptor, "local_map": config.local_map.kind,
-              **stage_report(timer, n)}
+              **stage_report(timer, n, parallel=("odometry",) if background else ())}
+    if reference is not None:
+        report["odometry_alone"] = reference
+        # loop closure = everything after odometry: the full run's wall time over KISS-ICP alone's
+        report["loop_closure_adds"] = wall / reference["wall_s"] - 1.0
     gt = dataset.gt_poses
     if gt is not None and len(gt) >= len(pipeline.odom_poses):
         traj = evaluate_trajectories(gt[:len(pipeline.odom_poses)], pipeline.scan_poses(),

@@ -52,6 +52,8 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
                        sets: list[str] = SET_OPT,
                        output: Optional[Path] = typer.Option(None, "--output", "-o", help="JSON report (default "
                                                              "results/bench_pipeline/<time>.json)"),
+                       baseline: bool = typer.Option(True, help="first run KISS-ICP alone on the same scans: "
+                                                     "what loop closure adds to it"),
                        progress: bool = typer.Option(True)) -> None:
     """Time per stage (per frame / per keyframe, median and p95), fps and peak memory of full SLAM."""
     from slam.bench_pipeline import TABLE_COLUMNS, bench_pipeline, save_report, table_rows
@@ -68,7 +70,8 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
         _simulate_with_bar(run_simulation, data, 0, None)
     bar, report_progress = _bar("bench pipeline", progress)
     try:
-        report = bench_pipeline(get_dataset(dataloader, data, sequence=sequence), cfg, scans, report_progress)
+        report = bench_pipeline(get_dataset(dataloader, data, sequence=sequence), cfg, scans, report_progress,
+                                baseline=baseline)
     finally:
         bar.close()
     report["command"] = {"data": str(data), "sequence": sequence, "scans": scans, "set": sets}
@@ -77,9 +80,13 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
     _print_table(f"per stage: {report['num_scans']} scans, {report['num_keyframes']} keyframes "
                  f"({report['descriptor']}, {report['local_map']} local map)", TABLE_COLUMNS, table_rows(report))
     ate = (f", ATE {report['ate_before_m']:.3f} m -> {report['ate_after_m']:.3f} m" if "ate_after_m" in report else "")
-    typer.echo(f"{report['fps']:.2f} scans/s, peak memory {report['peak_memory_mb']:.0f} MB, loops accepted "
-               f"{report['loops_accepted']}/{report['loops_verified']}{ate}; time share: loop closing "
+    where = "in a worker process" if report["background_odometry"] else "in this process"
+    typer.echo(f"{report['fps']:.2f} scans/s (KISS-ICP {where}), peak memory {report['peak_memory_mb']:.0f} MB, "
+               f"loops accepted {report['loops_accepted']}/{report['loops_verified']}{ate}; time share: loop closing "
                f"{100 * report['loop_closure_share']:.0f}%, odometry {100 * report['odometry_share']:.0f}%")
+    if "odometry_alone" in report:
+        typer.echo(f"KISS-ICP alone: {report['odometry_alone']['fps']:.2f} scans/s; the whole pipeline takes "
+                   f"{100 * report['loop_closure_adds']:+.0f}% on top of it (target: at most +30%)")
     typer.echo(f"report: {output}")
 
 

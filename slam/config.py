@@ -52,6 +52,9 @@ class OdometryConfig(Section):
     max_num_iterations: int = 500
     convergence_criterion: float = 1e-4
     max_num_threads: int = 0
+    background: bool = Field(True, description="`pse-slam run` / `bench`: KISS-ICP in its own process, beside the "
+                             "back-end (same poses; the two share the cores instead of taking turns)")
+    max_ahead: int = Field(8, ge=1, description="... at most this many scans ahead of the back-end")
     external: ExternalOdometryConfig = ExternalOdometryConfig()
 
 
@@ -146,6 +149,8 @@ class VerificationConfig(Section):
     max_correspondence_distance: float = Field(1.0, gt=0, description="final GICP correspondence gate (m)")
     coarse_correspondence_distances: tuple[float, ...] = Field(
         (5.0, 2.5), description="point-to-plane stages before GICP, to pull in drifted guesses (m)")
+    coarse_voxel_size: float | None = Field(1.0, gt=0, description="the point-to-plane stages run on maps "
+                                            "downsampled to this (m; None: on the GICP input)")
     coarse_min_inlier_fraction: float = Field(0.2, ge=0, le=1, description="skip a guess from which fewer query "
                                               "points than this lie within the first ICP gate of the match map (no overlap)")
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"

@@ -13,7 +13,8 @@ from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
 from slam.local_map import get_local_map
 from slam.loop_closer import LoopCloser, LoopRecord
-from slam.odometry import Deskewer, KissOdometry, azimuth_timestamps
+from slam.odometry import Deskewer, azimuth_timestamps
+from slam.odometry_worker import get_odometry_worker
 from slam.pose_graph import PoseGraph, odometry_information
 from slam.session import Session
 from slam.timing import StageTimer
@@ -37,6 +38,13 @@ def resolve_azimuth_times(config: SlamConfig, dataset) -> bool:
     return mode == "always" or (mode == "auto" and bool(getattr(dataset, "azimuth_times", False)))
 
 
+def sweep_times(frame: Frame, azimuth_times: bool) -> np.ndarray | None:
+    """The frame's per-point sweep times, else with `azimuth_times` times derived from azimuth."""
+    if frame.timestamps is None and azimuth_times:
+        return azimuth_timestamps(frame.points)
+    return frame.timestamps
+
+
 class SlamPipeline:
     """Feed scans in order with `process_scan` (KISS-ICP odometry) or `process_pose` (poses from
     an odometry of your own); read poses at any time.
@@ -46,14 +54,18 @@ class SlamPipeline:
     frame once enough loops into the map agree (`aligned`), and stays the odometry's until then.
     """
 
-    def __init__(self, config: SlamConfig, azimuth_times: bool = False, session: Session | None = None):
+    def __init__(self, config: SlamConfig, azimuth_times: bool = False, session: Session | None = None,
+                 background_odometry: bool = False):
         """azimuth_times: derive per-point times from azimuth for frames without them (see
         `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset.
-        session: a saved map to close loops into; it stays fixed, this run is joined to it."""
+        session: a saved map to close loops into; it stays fixed, this run is joined to it.
+        background_odometry: run KISS-ICP in a worker process (slam.odometry_worker), so that
+        `submit_scan` can go ahead of `complete_scan`; call `close` at the end."""
         self.config = config
         self.azimuth_times = azimuth_times
+        self.background_odometry = background_odometry
         self.timer = StageTimer()
-        self._kiss: KissOdometry | None = None  # made on the first process_scan
+        self._worker = None  # KISS-ICP (inline or in a worker process), made on the first scan
         self._deskewer: Deskewer | None = None  # for external odometry, made when first needed
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.local_map = get_local_map(config.local_map)
@@ -83,10 +95,16 @@ class SlamPipeline:
         self.last_sigma = float("nan")  # the odometry uncertainty given to the local map for the last scan
 
     @property
-    def odometry(self) -> KissOdometry:
-        if self._kiss is None:
-            self._kiss = KissOdometry(self.config.data, self.config.odometry)
-        return self._kiss
+    def odometry(self):
+        """The KISS-ICP worker (`slam.odometry_worker`): submit scans, take results in order."""
+        if self._worker is None:
+            self._worker = get_odometry_worker(self.config.data, self.config.odometry, self.background_odometry)
+        return self._worker
+
+    def close(self) -> None:
+        """Stop the odometry worker process, if any (the graph and results stay readable)."""
+        if self._worker is not None:
+            self._worker.close()
 
     def _new_graph(self, anchor_first: bool) -> PoseGraph:
         pg = self.config.pose_graph
@@ -94,15 +112,30 @@ class SlamPipeline:
                          anchor_first=anchor_first)
 
     def _sweep_times(self, frame: Frame) -> np.ndarray | None:
-        if frame.timestamps is None and self.azimuth_times:
-            return azimuth_timestamps(frame.points)
-        return frame.timestamps
+        return sweep_times(frame, self.azimuth_times)
 
     def process_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
         """Register one scan (sensor frame) with KISS-ICP, update the keyframe graph, close loops."""
-        times = self._sweep_times(frame)
-        with self.timer("odometry"):
-            odom = self.odometry.register(frame.points, times)
+        self.submit_scan(frame)
+        return self.complete_scan(index, frame, stamp)
+
+    def submit_scan(self, frame: Frame) -> None:
+        """Hand the next scan to KISS-ICP; with background odometry it registers while the
+        back-end works on earlier scans. Each submitted scan is then passed, in the same order,
+        to `complete_scan` (at most `odometry.max_ahead` may wait)."""
+        self.odometry.submit(frame.points, self._sweep_times(frame))
+
+    @property
+    def scans_in_flight(self) -> int:
+        """Scans submitted whose `complete_scan` has not come yet."""
+        return 0 if self._worker is None else self._worker.in_flight
+
+    def complete_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
+        """The oldest submitted scan (this `frame`): take its KISS-ICP pose (waiting for it if
+        need be), update the keyframe graph, close loops."""
+        with self.timer("odometry_wait"):
+            odom, seconds = self.odometry.result()
+        self.timer.add("odometry", seconds)
         return self._add(index, stamp, odom.T_world_scan, odom.points, frame.labels, odom.sigma)
 
     def process_pose(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray,

@@ -65,13 +65,30 @@ class _Run:
         self.skipped = self.no_odometry = self.bad_stamps = 0
         self.last_stamp = -np.inf
         self.recent: deque = deque(maxlen=10)  # last replayed scans of a resumed run, to prime KISS-ICP
+        self.pending: deque = deque()  # (scan, frame or None if unusable, resumed pose, sigma) not yet fed
+        self.completing = False
         self.source = str(getattr(dataset, "stamps_source", None) or getattr(dataset, "path", None) or dataset.name)
 
     def step(self, i: int, T_done: np.ndarray | None = None, sigma_done: float = np.nan) -> None:
         """Process scan i and write what it produced; an unusable scan is skipped and counted.
         T_done, sigma_done: its odometry pose and KISS-ICP threshold from an interrupted run being
-        resumed (used instead of KISS-ICP)."""
-        pipeline = self.pipeline
+        resumed (used instead of KISS-ICP). With KISS-ICP in a worker process the scan is only
+        submitted, and finished (`complete`) once `odometry.max_ahead` scans wait behind it, or
+        at `drain`."""
+        frame = self._read(i)
+        if frame is not None and T_done is None and self.odometry is None:
+            self.pipeline.submit_scan(frame)
+        self.pending.append((i, frame, T_done, sigma_done))
+        while len(self.pending) > (self.config.odometry.max_ahead if self.pipeline.background_odometry else 0):
+            self.complete()
+
+    def drain(self) -> None:
+        """Finish every scan still waiting for its odometry."""
+        while self.pending:
+            self.complete()
+
+    def _read(self, i: int):
+        """Scan i's frame, or None (logged and counted) when its stamp or its data is unusable."""
         try:
             stamp = float(self.stamps[i])
             if not stamp > self.last_stamp:  # also NaN
@@ -85,16 +102,27 @@ class _Run:
         except BadScanError as e:
             logger.warning("skipping scan %d: %s", i, e)
             self.skipped += 1
+            return None
+        self.last_stamp = stamp
+        return frame
+
+    def complete(self) -> None:
+        """Feed the oldest pending scan to the pipeline and write what it produced."""
+        pipeline = self.pipeline
+        i, frame, T_done, sigma_done = self.pending.popleft()
+        self.completing = True  # stays True if interrupted half-way: the pipeline may be mid-update
+        if frame is None:
             if pipeline.skip_scan(i):
                 self.writer.write_odometry(pipeline.odom_poses[-1])
+            self.completing = False
             return
-        self.last_stamp = stamp
+        stamp = float(self.stamps[i])
         before = len(pipeline.odom_poses)
         if T_done is not None and self.odometry is None:
             result = pipeline.replay_scan(i, frame, stamp, T_done, sigma_done)
             self.recent.append((pipeline.last_points, T_done))
         elif self.odometry is None:
-            result = pipeline.process_scan(i, frame, stamp)
+            result = pipeline.complete_scan(i, frame, stamp)
         else:
             cov = None if self.odometry.covariances is None else self.odometry.covariances[i]
             result = pipeline.process_pose(i, frame, stamp, self.odom_poses[i], cov,
@@ -105,6 +133,18 @@ class _Run:
         self.viewer.on_scan(i, frame, result, pipeline)
         if result.keyframe is not None and len(pipeline.keyframes) % self.config.output.flush_every_keyframes == 0:
             self.flush()
+        self.completing = False
+
+    def finish_interrupted(self) -> None:
+        """After Ctrl-C: finish the scans already read (KISS-ICP's worker ignores Ctrl-C), unless
+        the interruption came in the middle of one (the pipeline may be half-updated)."""
+        if self.completing:
+            self.pending.clear()
+            return
+        try:
+            self.drain()
+        except KeyboardInterrupt:  # a second Ctrl-C: those scans are left for --resume
+            self.pending.clear()
 
     def write_loops(self, records) -> None:
         """Loops within the run go to loops.csv as they come; loops into a saved map at the end."""
@@ -134,6 +174,7 @@ def _replay(run: _Run, done, n: int) -> None:
     try:
         for i in range(min(len(done.odometry), n)):
             run.step(i, done.odometry[i], done.sigma[i])
+        run.drain()
     finally:
         writer.muted = False
     if pipeline.loop_closer is not None:
@@ -162,7 +203,8 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     if resume and output is None:
         raise SlamError("--resume needs the results folder of the interrupted run (-o)")
     # the pipeline first: a bad descriptor or config fails before any results folder exists
-    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session)
+    pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session,
+                            background_odometry=config.odometry.background and odometry is None)
     folder = results_dir(output, dataset.name)
     gt = dataset.gt_poses
     anchor = gt[0] if gt is not None else np.eye(4)
@@ -185,6 +227,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
                 continue
             run.step(i)
             bar.set_postfix(kf=len(pipeline.keyframes), loops=pipeline.graph.num_loops)
+        run.drain()
         if not pipeline.odom_poses:
             raise BadScanError(getattr(dataset, "root", dataset.name), "no readable scan in the sequence")
         run.write_loops(pipeline.finish())
@@ -213,11 +256,13 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
             save_session(build_session(pipeline, anchor, stamps, dataset.name), save_to, dump_config(config),
                          pipeline.graph)
     except KeyboardInterrupt:
+        run.finish_interrupted()
         if pipeline.odom_poses:  # keep the optimised poses of what was processed
             run.flush()
             pipeline.graph.write_g2o(folder / "graph.g2o")
         raise
     finally:
+        pipeline.close()
         bar.close()
         writer.close()
         show.close()

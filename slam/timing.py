@@ -22,6 +22,10 @@ class StageTimer:
         finally:
             self.samples[stage].append(time.perf_counter() - start)
 
+    def add(self, stage: str, seconds: float) -> None:
+        """A sample timed elsewhere (e.g. in the odometry worker process)."""
+        self.samples[stage].append(seconds)
+
     def summary(self) -> dict[str, dict[str, float]]:
         out = {}
         for stage, values in self.samples.items():

@@ -127,7 +127,8 @@ def test_interrupted_run_resumes_from_what_it_wrote(world, tmp_path, monkeypatch
         run_sequence(_Failing(dataset, 25, KeyboardInterrupt()), config, out, progress=False)
     first_odometry = np.loadtxt(out / "odometry_kitti.txt")
     first_loops = (out / "loops.csv").read_text().splitlines()
-    assert len(first_odometry) == 25 and len(first_loops) > 1
+    done = len(first_odometry)  # the scans read before the interruption are finished
+    assert done == 25 and len(first_loops) > 1
     with open(out / "odometry_kitti.txt", "a") as f:
         f.write("1 0 0 0.5 0 1")  # killed while writing a row
 
@@ -142,10 +143,10 @@ def test_interrupted_run_resumes_from_what_it_wrote(world, tmp_path, monkeypatch
     resumed = run_sequence(dataset, config, out, progress=False, resume=True)
     odometry = np.loadtxt(out / "odometry_kitti.txt")
     assert odometry.shape == (30, 12)
-    np.testing.assert_array_equal(odometry[:25], first_odometry)  # kept as it was
+    np.testing.assert_array_equal(odometry[:done], first_odometry)  # kept as it was
     # the scans done before are not registered or verified again; the rest continue the odometry
     full_odometry = np.loadtxt(tmp_path / "full" / "odometry_kitti.txt")
-    assert np.abs(odometry[25:, 3::4] - full_odometry[25:, 3::4]).max() < 0.3
+    assert np.abs(odometry[done:, 3::4] - full_odometry[done:, 3::4]).max() < 0.3
     loops = (out / "loops.csv").read_text().splitlines()
     pairs = lambda rows: {tuple(r.split(",")[:2]) for r in rows[1:]}
     assert pairs(first_loops) <= pairs(loops)  # the loops found before are kept

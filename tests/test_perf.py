@@ -54,6 +54,19 @@ def test_bench_pipeline_times_every_stage(tiny_world):
     assert shares == pytest.approx(1.0)
     assert 0 < report["loop_closure_share"] < 1 and 0 < report["odometry_share"] < 1
     assert len(table_rows(report)) == len(stages) + 2
+    # KISS-ICP ran in its worker beside the rest: its time has no share; KISS-ICP alone came first
+    assert report["background_odometry"] and stages["odometry"]["share"] is None
+    assert stages["odometry_wait"]["calls"] == 20 and stages["odometry_wait"]["share"] is not None
+    alone = report["odometry_alone"]
+    assert alone["num_scans"] == 20 and alone["wall_s"] > 0
+    assert report["loop_closure_adds"] == pytest.approx(report["wall_s"] / alone["wall_s"] - 1)
+
+
+def test_bench_pipeline_in_one_process_gives_odometry_its_share(tiny_world):
+    cfg = apply_overrides(load_config(), {**FAST, "odometry.background": False})
+    report = bench_pipeline(get_dataset("kitti", tiny_world, sequence="00"), cfg, num_scans=12, baseline=False)
+    assert not report["background_odometry"] and "odometry_alone" not in report
+    assert 0 < report["stages"]["odometry"]["share"] < 1
 
 
 def test_overrides_sweep_and_errors():

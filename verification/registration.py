@@ -42,6 +42,7 @@ class PreparedCloud:
 
     cloud: object
     tree: object
+    coarse: PreparedCloud | None = None  # the same map downsampled for the coarse stages, made when first needed
 
     @property
     def points(self) -> np.ndarray:
@@ -67,6 +68,8 @@ class Registration:
     registration_type: "GICP", "PLANE_ICP" or "ICP" for the final stage (its Hessian is returned).
     coarse_registration_type: the same for the coarse stages; point-to-plane has the wider basin
         (all of 30 synthetic 1-2 m / 8-20 deg offsets converge, against 18 for GICP).
+    coarse_voxel_size: the coarse stages align the maps downsampled to this (m), a few times
+        fewer points than `voxel_size`'s (their gates are metres wide); None: the same clouds.
     num_neighbors: neighbours for covariance / normal estimation.
     max_iterations: per stage. num_threads: small_gicp threads.
     coarse_min_inlier_fraction: skip a guess from which fewer source points than this fraction lie
@@ -81,6 +84,7 @@ class Registration:
         coarse_correspondence_distances: tuple[float, ...] = (5.0, 2.5),
         registration_type: str = "GICP",
         coarse_registration_type: str = "PLANE_ICP",
+        coarse_voxel_size: float | None = 1.0,
         num_neighbors: int = 20,
         max_iterations: int = 30,
         num_threads: int = 2,
@@ -96,21 +100,31 @@ class Registration:
         self.coarse_correspondence_distances = tuple(coarse_correspondence_distances)
         self.registration_type = registration_type
         self.coarse_registration_type = coarse_registration_type
+        self.coarse_voxel_size = coarse_voxel_size
         self.num_neighbors = num_neighbors
         self.max_iterations = max_iterations
         self.num_threads = num_threads
         self.coarse_min_inlier_fraction = coarse_min_inlier_fraction
 
-    def prepare(self, points: np.ndarray) -> PreparedCloud:
-        """Downsample (N,3) points (metres) and estimate covariances; build the KD-tree."""
+    def prepare(self, points: np.ndarray, voxel_size: float | None = None) -> PreparedCloud:
+        """Downsample (N,3) points (metres) to `voxel_size` (default the GICP input's) and
+        estimate covariances; build the KD-tree."""
         import small_gicp
 
         pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[:, :3])
         cloud, tree = small_gicp.preprocess_points(
-            pts, downsampling_resolution=self.voxel_size, num_neighbors=self.num_neighbors,
+            pts, downsampling_resolution=voxel_size or self.voxel_size, num_neighbors=self.num_neighbors,
             num_threads=self.num_threads,
         )
         return PreparedCloud(cloud=cloud, tree=tree)
+
+    def coarse(self, prepared: PreparedCloud) -> PreparedCloud:
+        """The cloud the coarse stages use: `prepared` downsampled to coarse_voxel_size (kept on it)."""
+        if self.coarse_voxel_size is None or self.coarse_voxel_size <= self.voxel_size:
+            return prepared
+        if prepared.coarse is None:
+            prepared.coarse = self.prepare(prepared.points, self.coarse_voxel_size)
+        return prepared.coarse
 
     def align_prepared(self, source: PreparedCloud, target: PreparedCloud, T_init: np.ndarray) -> RegistrationOutput:
         """Align a prepared source onto a prepared target from T_init (T_target_source guess)."""
@@ -123,10 +137,12 @@ class Registration:
                          self.first_gate)
             return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"))
         result = None
-        stages = [(gate, self.coarse_registration_type) for gate in self.coarse_correspondence_distances]
-        for gate, kind in (*stages, (self.max_correspondence_distance, self.registration_type)):
+        coarse = (self.coarse(source), self.coarse(target)) if self.coarse_correspondence_distances else None
+        stages = [(gate, self.coarse_registration_type, coarse) for gate in self.coarse_correspondence_distances]
+        for gate, kind, (src, tgt) in (*stages, (self.max_correspondence_distance, self.registration_type,
+                                                 (source, target))):
             result = small_gicp.align(
-                target.cloud, source.cloud, target.tree, init_T_target_source=T,
+                tgt.cloud, src.cloud, tgt.tree, init_T_target_source=T,
                 registration_type=kind, max_correspondence_distance=gate,
                 num_threads=self.num_threads, max_iterations=self.max_iterations,
             )

@@ -1,0 +1,167 @@
+"""KISS-ICP in its own process, a few scans ahead of the back-end.
+
+KISS-ICP's and small_gicp's Python bindings hold the GIL, and KISS-ICP's registration gains next
+to nothing from a second thread, so on two cores the back-end (local maps, descriptors, ICP
+verification, iSAM2) can only run beside the odometry in another process. The worker registers
+scans in the order they are submitted and hands results back in that order: the poses are
+exactly those of an in-process `KissOdometry` fed the same scans.
+
+`InlineOdometry` is the same interface without a process (the library default, and the
+fallback when the worker cannot start).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import queue
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+
+import numpy as np
+
+from slam.config import DataConfig, OdometryConfig
+from slam.errors import SlamError
+from slam.odometry import KissOdometry, OdometryResult
+
+logger = logging.getLogger(__name__)
+
+_POLL_S = 0.5  # how often a waiting back-end checks that the worker is still alive
+
+
+class InlineOdometry:
+    """`submit` registers at once; `result` returns the results in submission order with the
+    seconds each registration took."""
+
+    def __init__(self, data: DataConfig, odometry: OdometryConfig):
+        self._odometry = KissOdometry(data, odometry)
+        self._done: deque[tuple[OdometryResult, float]] = deque()
+
+    def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
+        start = time.perf_counter()
+        out = self._odometry.register(points, timestamps)
+        self._done.append((out, time.perf_counter() - start))
+
+    def result(self) -> tuple[OdometryResult, float]:
+        return self._done.popleft()
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._done)
+
+    def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self._odometry.prime(scans)
+
+    def close(self) -> None:
+        pass
+
+
+def _serve(conn, data: dict, odometry: dict) -> None:
+    """The worker's loop: ("scan", points, times) -> ("ok", T, points, sigma, seconds);
+    ("prime", scans) -> nothing; None -> exit. An exception is sent back as ("error", text)."""
+    try:
+        kiss = KissOdometry(DataConfig(**data), OdometryConfig(**odometry))
+        while (msg := conn.recv()) is not None:
+            if msg[0] == "prime":
+                kiss.prime(msg[1])
+                continue
+            start = time.perf_counter()
+            out = kiss.register(msg[1], msg[2])
+            conn.send(("ok", out.T_world_scan, out.points, out.sigma, time.perf_counter() - start))
+    except EOFError:  # the parent went away
+        return
+    except BaseException:  # noqa: BLE001 - everything goes back to the parent, which raises it
+        conn.send(("error", traceback.format_exc()))
+
+
+class BackgroundOdometry:
+    """KISS-ICP in a child process (`python -m slam.odometry_worker`, so the caller's script is
+    never re-imported, guarded or not). `submit` does not wait (a thread sends the scans),
+    `result` waits for the oldest; the caller bounds how many are in flight (each holds its
+    scan twice, as sent and as deskewed)."""
+
+    def __init__(self, data: DataConfig, odometry: OdometryConfig):
+        self._conn, theirs = mp.Pipe()
+        args = json.dumps({"data": data.model_dump(), "odometry": odometry.model_dump()})
+        try:
+            self._process = subprocess.Popen([sys.executable, "-m", "slam.odometry_worker", str(theirs.fileno()), args],
+                                             pass_fds=[theirs.fileno()])
+        finally:
+            theirs.close()
+        self._outbox: queue.Queue = queue.Queue()
+        self._sender = threading.Thread(target=self._send_loop, name="pse-slam-odometry-send", daemon=True)
+        self._sender.start()
+        self.in_flight = 0
+
+    def _send_loop(self) -> None:
+        while True:
+            msg = self._outbox.get()
+            try:
+                self._conn.send(msg)
+            except OSError:  # the worker is gone; result() says why
+                return
+            if msg is None:
+                return
+
+    def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
+        self._outbox.put(("scan", points, timestamps))
+        self.in_flight += 1
+
+    def result(self) -> tuple[OdometryResult, float]:
+        if self.in_flight == 0:
+            raise RuntimeError("no scan submitted")
+        while not self._conn.poll(_POLL_S):
+            if self._process.poll() is not None:
+                raise SlamError(f"the odometry worker died (exit code {self._process.returncode})")
+        try:
+            msg = self._conn.recv()
+        except EOFError:
+            raise SlamError(f"the odometry worker died (exit code {self._process.wait()})") from None
+        if msg[0] == "error":
+            self.close()
+            raise SlamError(f"the odometry worker failed:\n{msg[1]}")
+        self.in_flight -= 1
+        _, T, points, sigma, seconds = msg
+        return OdometryResult(T, points, sigma), seconds
+
+    def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self._outbox.put(("prime", scans))
+
+    def close(self) -> None:
+        """Stop the worker: at once if scans are still in flight (an interrupted run), else
+        after its last reply."""
+        if self._process.poll() is None and self.in_flight:
+            self._process.kill()
+            self._process.wait()
+        if self._process.poll() is None:
+            self._outbox.put(None)
+            try:
+                self._process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
+        self._conn.close()
+
+
+def get_odometry_worker(data: DataConfig, odometry: OdometryConfig, background: bool):
+    """BackgroundOdometry when `background` (falls back to InlineOdometry, with a warning, if
+    the process cannot start), else InlineOdometry."""
+    if background:
+        try:
+            return BackgroundOdometry(data, odometry)
+        except OSError as e:
+            logger.warning("odometry worker process not started (%s): KISS-ICP runs in this process", e)
+    return InlineOdometry(data, odometry)
+
+
+if __name__ == "__main__":  # the worker process: fd of its end of the pipe, configs as JSON
+    import signal
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops this worker
+    _config = json.loads(sys.argv[2])
+    _serve(Connection(int(sys.argv[1])), _config["data"], _config["odometry"])
