@@ -126,9 +126,9 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | Non
     if len(points) == 0:
         return (points, *extras, np.zeros(0, dtype=np.int64))
     keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    # per-column reductions: numpy's axis-0 min/max over (N,3) rows is ~8x slower
+    x, y, z = (keys[:, i] - keys[:, i].min() for i in range(3))
+    flat = (x * (int(y.max()) + 1) + y) * (int(z.max()) + 1) + z
     # np.unique(flat, return_index=True), 1.2-4x faster: an unstable sort, then the smallest
     # index of each run of equal keys (the same points, in the same voxel order)
     order = np.argsort(flat)

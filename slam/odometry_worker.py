@@ -92,9 +92,12 @@ class BackgroundOdometry:
                                              pass_fds=[theirs.fileno()])
         finally:
             theirs.close()
+        # one thread sends scans, one takes replies as soon as they come: the worker never waits
+        # for the back-end to read (a reply of a few MB does not fit in the pipe)
         self._outbox: queue.Queue = queue.Queue()
-        self._sender = threading.Thread(target=self._send_loop, name="pse-slam-odometry-send", daemon=True)
-        self._sender.start()
+        self._inbox: queue.Queue = queue.Queue()
+        for loop, name in ((self._send_loop, "send"), (self._receive_loop, "receive")):
+            threading.Thread(target=loop, name=f"pse-slam-odometry-{name}", daemon=True).start()
         self.in_flight = 0
 
     def _send_loop(self) -> None:
@@ -107,6 +110,17 @@ class BackgroundOdometry:
             if msg is None:
                 return
 
+    def _receive_loop(self) -> None:
+        while True:
+            try:
+                msg = self._conn.recv()
+            except (EOFError, OSError):
+                self._inbox.put(("gone",))
+                return
+            self._inbox.put(msg)
+            if msg[0] == "error":
+                return
+
     def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
         self._outbox.put(("scan", points, timestamps))
         self.in_flight += 1
@@ -114,13 +128,15 @@ class BackgroundOdometry:
     def result(self) -> tuple[OdometryResult, float]:
         if self.in_flight == 0:
             raise RuntimeError("no scan submitted")
-        while not self._conn.poll(_POLL_S):
-            if self._process.poll() is not None:
-                raise SlamError(f"the odometry worker died (exit code {self._process.returncode})")
-        try:
-            msg = self._conn.recv()
-        except EOFError:
-            raise SlamError(f"the odometry worker died (exit code {self._process.wait()})") from None
+        while True:
+            try:
+                msg = self._inbox.get(timeout=_POLL_S)
+                break
+            except queue.Empty:
+                if self._process.poll() is not None and self._inbox.empty():
+                    raise SlamError(f"the odometry worker died (exit code {self._process.returncode})") from None
+        if msg[0] == "gone":
+            raise SlamError(f"the odometry worker died (exit code {self._process.wait()})")
         if msg[0] == "error":
             self.close()
             raise SlamError(f"the odometry worker failed:\n{msg[1]}")

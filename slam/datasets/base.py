@@ -74,11 +74,12 @@ def check_points(points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarra
 
     if points.ndim != 2 or points.shape[1] < 3:
         raise BadScanError(source, f"expected an (N,3+) point array, got shape {points.shape}")
-    xyz = np.asarray(points[:, :3], dtype=np.float64)
-    keep = np.isfinite(xyz).all(axis=1) & (np.abs(xyz) < 1e5).all(axis=1)
+    raw = points[:, :3]
+    keep = (np.abs(raw) < 1e5).all(axis=1)  # False for NaN and inf too; on the input's own dtype
     if not keep.any():
         raise BadScanError(source, "scan has no usable points (empty, or all NaN/inf/huge)")
-    return xyz[keep], keep
+    xyz = np.ascontiguousarray(raw, dtype=np.float64)
+    return (xyz if keep.all() else xyz[keep]), keep
 
 
 def normalise_times(times: np.ndarray) -> np.ndarray:
