@@ -66,17 +66,10 @@ def run_pse_slam(dataset, cfg, n: int, out: Path) -> dict:
 
 def run_kiss_icp(dataset, cfg, n: int) -> dict:
     """KISS-ICP alone, through the wrapper pse-slam uses (same settings, same mid-sweep deskew)."""
-    from slam.odometry import KissOdometry, azimuth_timestamps
-    from slam.pipeline import resolve_azimuth_times
+    from slam.bench_pipeline import odometry_baseline
 
-    odom, azimuth = KissOdometry(cfg.data, cfg.odometry), resolve_azimuth_times(cfg, dataset)
-    poses, start = [], time.perf_counter()
-    for i in range(n):
-        frame = dataset[i]
-        times = frame.timestamps if frame.timestamps is not None or not azimuth else azimuth_timestamps(frame.points)
-        poses.append(odom.register(frame.points, times).T_world_scan)
-    wall = time.perf_counter() - start
-    return {"wall_s": wall, "ate_m": _ate(dataset.gt_poses, np.stack(poses))}
+    timing, poses = odometry_baseline(dataset, cfg, n)
+    return {"wall_s": timing["wall_s"], "ate_m": _ate(dataset.gt_poses, poses)}
 
 
 def _peers_python(venv: Path, install: bool) -> tuple[Path | None, str]:

@@ -8,7 +8,6 @@ descriptor) to the next's, which also holds the graph update that added the next
 """
 from __future__ import annotations
 
-import resource
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,7 +17,7 @@ import numpy as np
 from slam.config import SlamConfig
 from slam.errors import BadScanError
 from slam.pipeline import SlamPipeline, resolve_azimuth_times, sweep_times
-from slam.timing import StageTimer
+from slam.timing import StageTimer, peak_memory_mb
 
 FRAME_STAGES = ("read", "odometry", "odometry_wait", "deskew", "local_map")
 # (stage, parent): sub-stages are inside their parent's time and are not added to totals
@@ -157,25 +156,27 @@ def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: F
                 progress(j + 1, n)
 
 
-def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None) -> dict:
+def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None
+                      ) -> tuple[dict, np.ndarray]:
     """KISS-ICP alone (read + deskew + register, in this process), the reference for what loop
-    closure adds: wall time and scans per second."""
+    closure adds: ({wall time, scans per second}, (N,4,4) poses of the scans read)."""
     from slam.odometry import KissOdometry
 
     n = len(dataset) if num_scans is None else min(num_scans, len(dataset))
     odometry = KissOdometry(config.data, config.odometry)
     azimuth = resolve_azimuth_times(config, dataset)
+    poses = []
     start = time.perf_counter()
     for i in range(n):
         try:
             frame = dataset[i]
         except BadScanError:
             continue
-        odometry.register(frame.points, sweep_times(frame, azimuth))
+        poses.append(odometry.register(frame.points, sweep_times(frame, azimuth)).T_world_scan)
         if progress is not None:
             progress(i + 1, n)
     wall = time.perf_counter() - start
-    return {"num_scans": n, "wall_s": wall, "fps": n / wall}
+    return {"num_scans": n, "wall_s": wall, "fps": n / wall}, np.stack(poses)
 
 
 def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None,
@@ -187,7 +188,7 @@ def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, pr
     from slam.evaluation import evaluate_trajectories
 
     n = len(dataset) if num_scans is None else min(num_scans, len(dataset))
-    reference = odometry_baseline(dataset, config, n, progress) if baseline else None
+    reference = odometry_baseline(dataset, config, n, progress)[0] if baseline else None
     background = config.odometry.background
     pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), background_odometry=background)
     timer = FrameTimer()
@@ -205,7 +206,7 @@ def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, pr
     wall = time.perf_counter() - start
     report = {"num_scans": n, "num_keyframes": len(pipeline.keyframes), "wall_s": wall, "fps": n / wall,
               "background_odometry": background,
-              "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+              **peak_memory_mb(),
               "loops_verified": len(pipeline.loops),
               "loops_accepted": sum(r.result.accepted for r in pipeline.loops),
               "descriptor": config.loop_closure.descriptor, "local_map": config.local_map.kind,

@@ -150,6 +150,8 @@ class BackgroundOdometry:
     def close(self) -> None:
         """Stop the worker: at once if scans are still in flight (an interrupted run), else
         after its last reply."""
+        if self._conn.closed:
+            return
         if self._process.poll() is None and self.in_flight:
             self._process.kill()
             self._process.wait()

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import logging
-import resource
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from slam.pipeline import SlamPipeline, resolve_azimuth_times
 from slam.run_metrics import run_metrics
 from slam.resume import load_resume
 from slam.session import Session, build_session, check_compatible, save_session
+from slam.timing import peak_memory_mb
 from slam.viewer import NullViewer, Viewer, get_viewer
 
 logger = logging.getLogger(__name__)
@@ -228,6 +228,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
             run.step(i)
             bar.set_postfix(kf=len(pipeline.keyframes), loops=pipeline.graph.num_loops)
         run.drain()
+        pipeline.close()  # KISS-ICP's worker is done: its peak memory is counted below
         if not pipeline.odom_poses:
             raise BadScanError(getattr(dataset, "root", dataset.name), "no readable scan in the sequence")
         run.write_loops(pipeline.finish())
@@ -238,7 +239,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
         metrics["skipped_timestamps"] = run.bad_stamps
         if getattr(dataset, "ends_early_s", None) is not None:
             metrics["topic_ends_before_bag_s"] = dataset.ends_early_s
-        metrics["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        metrics.update(peak_memory_mb())
         if odometry is not None:
             metrics["odometry"] = {"source": odometry.source, "association": odometry.association,
                                    "jumps": len(odometry.jumps), "edges_down_weighted": pipeline.jumps,

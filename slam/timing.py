@@ -1,6 +1,7 @@
 """Per-stage wall-clock timing of the SLAM loop (no I/O)."""
 from __future__ import annotations
 
+import resource
 import time
 from collections import defaultdict
 from contextlib import contextmanager
@@ -34,3 +35,11 @@ class StageTimer:
                           "p95_ms": float(np.percentile(ms, 95)), "mean_ms": float(ms.mean()),
                           "total_s": float(ms.sum() / 1e3)}
         return out
+
+
+def peak_memory_mb() -> dict[str, float]:
+    """Peak resident memory (MB) of this process and of its largest finished child process (the
+    odometry worker, once closed), and their sum: an upper bound of the two together."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    return {"peak_memory_mb": own + child, "peak_memory_main_mb": own, "peak_memory_worker_mb": child}

@@ -43,6 +43,7 @@ class PreparedCloud:
     cloud: object
     tree: object
     coarse: PreparedCloud | None = None  # the same map downsampled for the coarse stages, made when first needed
+    index: object | None = None  # its acceptance.TargetIndex as a match map, made when first needed
 
     @property
     def points(self) -> np.ndarray:

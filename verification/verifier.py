@@ -122,7 +122,9 @@ class Verifier:
         if keep_best is not None and len(guesses) > keep_best:
             near = [self.registration.near_fraction(src, tgt, T) for _, T in guesses]
             guesses = [guesses[i] for i in np.argsort(near)[::-1][:keep_best]]
-        target = self.acceptance.index_target(tgt_pts, tgt.normals)
+        if tgt.index is None:  # kept with the cached cloud: a match map is verified against several queries
+            tgt.index = self.acceptance.index_target(tgt_pts, tgt.normals)
+        target = tgt.index
         src_pts, src_normals = src.points, src.normals
         best = None
         tried = {}
