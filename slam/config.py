@@ -155,7 +155,8 @@ class VerificationConfig(Section):
                                               "points than this lie within the first ICP gate of the match map (no overlap)")
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
     coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
-    num_threads: int = Field(2, ge=1)
+    num_threads: int = Field(1, ge=1, description="small_gicp threads; 1 leaves the other core to KISS-ICP's worker "
+                             "(full demo: 4.04 scans/s against 3.74 with 2)")
     inlier_distance: float = Field(0.5, gt=0, description="a point within this (m) of the other map is an inlier")
     min_fitness: float = Field(0.5, ge=0, le=1, description="accept only above this inlier fraction")
     max_rmse: float = Field(0.35, gt=0, description="accept only below this inlier RMSE (m)")
