@@ -1,10 +1,10 @@
 """KISS-ICP in its own process, a few scans ahead of the back-end.
 
-KISS-ICP's and small_gicp's Python bindings hold the GIL, and KISS-ICP's registration gains next
-to nothing from a second thread, so on two cores the back-end (local maps, descriptors, ICP
-verification, iSAM2) can only run beside the odometry in another process. The worker registers
-scans in the order they are submitted and hands results back in that order: the poses are
-exactly those of an in-process `KissOdometry` fed the same scans.
+KISS-ICP's and small_gicp's Python bindings hold the GIL (two threads running KISS-ICP take twice
+the time of one), so the back-end (local maps, descriptors, ICP verification, iSAM2) can only run
+beside the odometry in another process. The worker registers scans in the order they are
+submitted and hands results back in that order: the poses are those of an in-process
+`KissOdometry` fed the same scans (up to the round-off of KISS-ICP's parallel sums, ~1e-13 m).
 
 `InlineOdometry` is the same interface without a process (the library default, and the
 fallback when the worker cannot start).
