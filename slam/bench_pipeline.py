@@ -9,6 +9,7 @@ descriptor) to the next's, which also holds the graph update that added the next
 from __future__ import annotations
 
 import time
+from collections import deque
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -128,32 +129,35 @@ def stage_report(timer: FrameTimer, num_frames: int, parallel: tuple[str, ...] =
             "odometry_share": odom_s / top_total if top_total else None}
 
 
-def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: FrameTimer | None,
-           progress=None) -> None:
+def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: FrameTimer, progress=None) -> None:
     """Feed scans 0..n-1 as `pse-slam run` does: read, submit to KISS-ICP, and complete each scan
     once `odometry.max_ahead` more are in flight (at once without background odometry)."""
     ahead = pipeline.config.odometry.max_ahead if pipeline.background_odometry else 0
-    pending: list = []
-    timer = timer or FrameTimer()
-    for i in range(n + ahead + 1):
-        if i < n:
-            timer.frame = i
-            try:
-                with timer("read"):
-                    frame = dataset[i]
-                pipeline.submit_scan(frame)
-            except BadScanError:
-                frame = None
-            pending.append((i, frame))
-        while pending and (len(pending) > ahead or i >= n):
-            j, frame = pending.pop(0)
-            timer.frame = j
-            if frame is None:
-                pipeline.skip_scan(j)
-            else:
-                pipeline.complete_scan(j, frame, float(stamps[j]))
-            if progress is not None:
-                progress(j + 1, n)
+    pending: deque = deque()
+
+    def complete() -> None:
+        j, frame = pending.popleft()
+        timer.frame = j
+        if frame is None:
+            pipeline.skip_scan(j)
+        else:
+            pipeline.complete_scan(j, frame, float(stamps[j]))
+        if progress is not None:
+            progress(j + 1, n)
+
+    for i in range(n):
+        timer.frame = i
+        try:
+            with timer("read"):
+                frame = dataset[i]
+            pipeline.submit_scan(frame)
+        except BadScanError:
+            frame = None
+        pending.append((i, frame))
+        while len(pending) > ahead:
+            complete()
+    while pending:
+        complete()
 
 
 def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None
