@@ -125,11 +125,6 @@ class SlamPipeline:
         to `complete_scan` (at most `odometry.max_ahead` may wait)."""
         self.odometry.submit(frame.points, self._sweep_times(frame))
 
-    @property
-    def scans_in_flight(self) -> int:
-        """Scans submitted whose `complete_scan` has not come yet."""
-        return 0 if self._worker is None else self._worker.in_flight
-
     def complete_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
         """The oldest submitted scan (this `frame`): take its KISS-ICP pose (waiting for it if
         need be), update the keyframe graph, close loops."""
