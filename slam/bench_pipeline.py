@@ -130,7 +130,7 @@ def stage_report(timer: FrameTimer, num_frames: int, parallel: tuple[str, ...] =
 
 
 def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: FrameTimer, progress=None) -> None:
-    """Feed scans 0..n-1 as `pse-slam run` does: read, submit to KISS-ICP, and complete each scan
+    """Feed scans 0..n-1 as `pse-slam run` does: read, submit to the odometry, and complete each scan
     once `odometry.max_ahead` more are in flight (at once without background odometry)."""
     ahead = pipeline.config.odometry.max_ahead if pipeline.background_odometry else 0
     pending: deque = deque()
@@ -162,12 +162,12 @@ def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: F
 
 def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None
                       ) -> tuple[dict, np.ndarray]:
-    """KISS-ICP alone (read + deskew + register, in this process), the reference for what loop
+    """The odometry alone (`odometry.kind`: read + deskew + register, in this process), the reference for what loop
     closure adds: ({wall time, scans per second}, (N,4,4) poses of the scans read)."""
-    from slam.odometry import KissOdometry
+    from slam.odometry import make_odometry
 
     n = len(dataset) if num_scans is None else min(num_scans, len(dataset))
-    odometry = KissOdometry(config.data, config.odometry)
+    odometry = make_odometry(config.data, config.odometry)
     azimuth = resolve_azimuth_times(config, dataset)
     poses = []
     start = time.perf_counter()
@@ -186,8 +186,8 @@ def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None,
 def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None,
                    baseline: bool = True) -> dict:
     """Run the SLAM loop over the first `num_scans` scans of `dataset` with per-stage timing,
-    KISS-ICP in a worker process when `odometry.background` (as `pse-slam run`); with `baseline`,
-    KISS-ICP alone on the same scans first (`odometry_baseline`), and what loop closure adds to
+    the odometry in a worker process when `odometry.background` (as `pse-slam run`); with `baseline`,
+    the odometry alone on the same scans first (`odometry_baseline`), and what loop closure adds to
     it. progress(done, total) is called after each scan. Returns the JSON-ready report."""
     from slam.evaluation import evaluate_trajectories
 
@@ -209,7 +209,7 @@ def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, pr
         pipeline.close()
     wall = time.perf_counter() - start
     report = {"num_scans": n, "num_keyframes": len(pipeline.keyframes), "wall_s": wall, "fps": n / wall,
-              "background_odometry": background,
+              "background_odometry": background, "odometry_kind": config.odometry.kind,
               **peak_memory_mb(),
               "loops_verified": len(pipeline.loops),
               "loops_accepted": sum(r.result.accepted for r in pipeline.loops),
@@ -217,7 +217,7 @@ def bench_pipeline(dataset, config: SlamConfig, num_scans: int | None = None, pr
               **stage_report(timer, n, parallel=("odometry",) if background else ())}
     if reference is not None:
         report["odometry_alone"] = reference
-        # loop closure = everything after odometry: the full run's wall time over KISS-ICP alone's
+        # loop closure = everything after odometry: the full run's wall time over the odometry's alone
         report["loop_closure_adds"] = wall / reference["wall_s"] - 1.0
     gt = dataset.gt_poses
     if gt is not None and len(gt) >= len(pipeline.odom_poses):

@@ -398,14 +398,14 @@ def drive_local_maps(world, scene, s: float, rng: np.random.Generator, turn_deg:
     every kind fed the same scans, odometry poses and uncertainties, built at the centre scan."""
     from slam.config import load_config
     from slam.local_map import get_local_map
-    from slam.odometry import KissOdometry
+    from slam.odometry import make_odometry
     from slam.simulation.drive import centre_index, drive_pass
 
     window = setup.local_map_settings("dom").window_m
     scans = drive_pass(world, scene, s, rng, turn_deg, window_m=window, warmup_m=DRIVE_WARMUP_M,
                        step_m=DRIVE_STEP_M, cars=setup.drive_cars)
     cfg = load_config()
-    odometry = KissOdometry(cfg.data, cfg.odometry)
+    odometry = make_odometry(cfg.data, cfg.odometry)
     builders = {k: get_local_map(setup.local_map_settings(k)) for k in setup.local_maps}
     centre, at, maps = centre_index(window, DRIVE_WARMUP_M, DRIVE_STEP_M), {}, {}
     for k, scan in enumerate(scans):

@@ -12,7 +12,7 @@ from slam import __version__
 from slam.errors import SlamError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="LiDAR SLAM back-end with verified loop closure (KISS-ICP odometry, "
+                  help="LiDAR SLAM back-end with verified loop closure (KISS-ICP-style odometry, "
                        "Scan Context / PSE-Match loop candidates, ICP verification, GTSAM iSAM2).")
 
 
@@ -87,7 +87,7 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
         output: Optional[Path] = typer.Option(None, "--output", "-o", help="results folder (default results/<time>_<name>)"),
         descriptor: Optional[str] = DESC_OPT, local_map: Optional[str] = LOCAL_MAP_OPT,
         odometry: Optional[Path] = typer.Option(
-            None, "--odometry", help="your odometry instead of KISS-ICP: a KITTI or TUM pose file (frame: see "
+            None, "--odometry", help="your odometry instead of ours: a KITTI or TUM pose file (frame: see "
                                      "--odometry-frame), paired with scans by index or timestamp (odometry.external.match)"),
         odometry_frame: str = typer.Option("gt", help="frame of the --odometry poses: gt = the dataset's ground-truth "
                                                       "frame (KITTI: left camera), sensor = the LiDAR"),
@@ -121,7 +121,7 @@ def run(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[
 
 def _external_odometry(dataset, data: Path, dataloader: str, cfg, path: Optional[Path], frame: str,
                        topic: Optional[str], tf_child: Optional[str]):
-    """The ExternalOdometry the options ask for (a pose file or a bag topic), or None for KISS-ICP."""
+    """The ExternalOdometry the options ask for (a pose file or a bag topic), or None for our odometry (`odometry.kind`)."""
     from slam.errors import ConfigError
 
     if path is None and topic is None:

@@ -52,7 +52,7 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
                        sets: list[str] = SET_OPT,
                        output: Optional[Path] = typer.Option(None, "--output", "-o", help="JSON report (default "
                                                              "results/bench_pipeline/<time>.json)"),
-                       baseline: bool = typer.Option(True, help="first run KISS-ICP alone on the same scans: "
+                       baseline: bool = typer.Option(True, help="first run the odometry alone on the same scans: "
                                                      "what loop closure adds to it"),
                        progress: bool = typer.Option(True)) -> None:
     """Time per stage (per frame / per keyframe, median and p95), fps and peak memory of full SLAM."""
@@ -81,11 +81,11 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
                  f"({report['descriptor']}, {report['local_map']} local map)", TABLE_COLUMNS, table_rows(report))
     ate = (f", ATE {report['ate_before_m']:.3f} m -> {report['ate_after_m']:.3f} m" if "ate_after_m" in report else "")
     where = "in a worker process" if report["background_odometry"] else "in this process"
-    typer.echo(f"{report['fps']:.2f} scans/s (KISS-ICP {where}), peak memory {report['peak_memory_mb']:.0f} MB, "
+    typer.echo(f"{report['fps']:.2f} scans/s (odometry {report['odometry_kind']} {where}), peak memory {report['peak_memory_mb']:.0f} MB, "
                f"loops accepted {report['loops_accepted']}/{report['loops_verified']}{ate}; time share: loop closing "
                f"{100 * report['loop_closure_share']:.0f}%, odometry {100 * report['odometry_share']:.0f}%")
     if "odometry_alone" in report:
-        typer.echo(f"KISS-ICP alone: {report['odometry_alone']['fps']:.2f} scans/s; the whole pipeline takes "
+        typer.echo(f"{report['odometry_kind']} alone: {report['odometry_alone']['fps']:.2f} scans/s; the whole pipeline takes "
                    f"{100 * report['loop_closure_adds']:+.0f}% on top of it (target: at most +30%)")
     typer.echo(f"report: {output}")
 

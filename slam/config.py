@@ -45,14 +45,21 @@ class ExternalOdometryConfig(Section):
 
 
 class OdometryConfig(Section):
-    voxel_size: float | None = Field(None, description="KISS-ICP map voxel (m); default max_range/100")
-    max_points_per_voxel: int = 20
-    initial_threshold: float = 2.0
-    min_motion_th: float = 0.1
-    max_num_iterations: int = 500
-    convergence_criterion: float = 1e-4
-    max_num_threads: int = 0
-    background: bool = Field(True, description="`pse-slam run` / `bench`: KISS-ICP in its own process, beside the "
+    kind: Literal["vgicp", "kiss-icp"] = Field(
+        "vgicp", description="vgicp: KISS-ICP's pipeline (deskew, constant-velocity prediction, adaptive threshold) "
+        "with small_gicp's VGICP registration on a Gaussian voxel map, ~3x faster; kiss-icp: KISS-ICP as published")
+    voxel_size: float | None = Field(None, description="map voxel (m), also vgicp's source downsampling; "
+                                     "default max_range/100")
+    max_points_per_voxel: int = Field(20, description="kiss-icp: points kept per map voxel")
+    initial_threshold: float = Field(2.0, description="adaptive threshold (both kinds): its value before any motion (m)")
+    min_motion_th: float = Field(0.1, description="... steps shorter than this (m) do not update it")
+    max_num_iterations: int = Field(500, description="kiss-icp: ICP iterations at most")
+    convergence_criterion: float = Field(1e-4, description="kiss-icp: ICP stops below this update")
+    max_num_threads: int = Field(0, description="registration threads (0: all cores for kiss-icp, 1 for vgicp)")
+    num_neighbors: int = Field(10, ge=3, description="vgicp: neighbours for each source point's covariance")
+    vgicp_max_iterations: int = Field(20, ge=1, description="vgicp: Gauss-Newton iterations at most")
+    map_horizon: int = Field(100, ge=1, description="vgicp: map voxels unseen for this many scans are dropped")
+    background: bool = Field(True, description="`pse-slam run` / `bench`: the odometry in its own process, beside the "
                              "back-end (same poses; the two share the cores instead of taking turns)")
     max_ahead: int = Field(8, ge=1, description="... at most this many scans ahead of the back-end")
     external: ExternalOdometryConfig = ExternalOdometryConfig()

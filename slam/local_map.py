@@ -70,6 +70,14 @@ class _Stored:
     travelled: float  # odometry distance (m) from the start at this scan
 
 
+def scan_subset(points: np.ndarray, max_range: float, voxel_size: float) -> np.ndarray:
+    """Indices of the points an accumulated map keeps of one scan ((N,3), sensor frame): those
+    within `max_range` (m), the first of each voxel of edge `voxel_size` (m). Applied again to
+    the subset it keeps every point, in the same order."""
+    near = np.flatnonzero(np.einsum("ij,ij->i", points, points) < max_range**2)
+    return near[geometry.voxel_downsample(points[near], voxel_size)[-1]]
+
+
 class AccumulatedLocalMap(_Travel):
     """Keeps recent downsampled scans; `build` merges those within `window_m`/2 of a keyframe.
 
@@ -87,9 +95,14 @@ class AccumulatedLocalMap(_Travel):
                  sigma: float = 0.0) -> None:
         """Store one scan ((N,3) in its sensor frame, optional (N,) labels) at its odometry pose."""
         self.advance(T_world_scan)
-        near = np.einsum("ij,ij->i", points, points) < self.max_range**2
-        pts, lab, _ = geometry.voxel_downsample(points[near], self.voxel_size, None if labels is None else labels[near])
-        self._scans.append(_Stored(T_world_scan.copy(), pts.astype(np.float32), lab, self.travelled))
+        keep = scan_subset(points, self.max_range, self.voxel_size)
+        self._scans.append(_Stored(T_world_scan.copy(), points[keep].astype(np.float32),
+                                   None if labels is None else labels[keep], self.travelled))
+
+    @property
+    def scan_reduction(self) -> tuple[float, float]:
+        """(max_range, voxel_size) of `scan_subset`: an odometry worker may send only that subset."""
+        return self.max_range, self.voxel_size
 
     def ready(self, centre: float) -> bool:
         """Whether the scans after a keyframe at travel `centre` (m) cover its half window."""

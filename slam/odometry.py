@@ -14,13 +14,14 @@ class OdometryResult:
     """T_world_scan: (4,4) pose of the scan's sensor frame in the odometry world frame.
 
     points: (N,3) the scan in its sensor frame at mid-sweep, deskewed when timestamps were given,
-        same order and length as the input (so labels stay aligned).
+        same order and length as the input (so labels stay aligned), or the rows `kept` of it.
     sigma: KISS-ICP's adaptive correspondence threshold (m), a proxy of registration uncertainty.
     """
 
     T_world_scan: np.ndarray
     points: np.ndarray
     sigma: float
+    kept: np.ndarray | None = None  # when `points` is a subset of the scan: their indices in it (for labels)
 
 
 class Deskewer:
@@ -95,6 +96,101 @@ class KissOdometry:
         if scans:
             kiss.last_pose = scans[-1][1].copy()
             kiss.last_delta = geometry.inv(scans[-2][1]) @ scans[-1][1] if len(scans) > 1 else np.eye(4)
+
+
+class VgicpOdometry:
+    """KISS-ICP's odometry loop with small_gicp's VGICP in place of its point-to-point ICP.
+
+    The steps are those of `KissICP.register_frame`: range crop, constant-velocity prediction
+    (and deskew, through `Deskewer`), KISS-ICP's adaptive threshold (the `sigma` the local map
+    is given), and a local map updated with each registered scan. What differs is the
+    registration: VGICP (small_gicp) against a Gaussian voxel map looks up one voxel per source
+    point and its Gauss-Newton steps converge in a few iterations, where KISS-ICP's
+    point-to-point ICP searches 27 voxels of up to 20 points for every source point, for ~15
+    iterations. Measured on the demo world: 3x faster for the same or lower drift
+    (`python benchmarks/odometry_kinds.py`).
+
+    voxel_size: source downsampling and map voxel (m); map voxels not seen for `map_horizon`
+    scans are dropped.
+    """
+
+    def __init__(self, data: DataConfig, odometry: OdometryConfig):
+        import small_gicp
+        from kiss_icp.config.parser import KISSConfig
+        from kiss_icp.threshold import AdaptiveThreshold
+
+        config = KISSConfig()
+        config.data.max_range = data.max_range
+        config.adaptive_threshold.initial_threshold = odometry.initial_threshold
+        config.adaptive_threshold.min_motion_th = odometry.min_motion_th
+        self._threshold = AdaptiveThreshold(config)
+        self._voxel = odometry.voxel_size or data.max_range / 100.0
+        self._map = small_gicp.GaussianVoxelMap(self._voxel)
+        self._map.set_lru(horizon=odometry.map_horizon, clear_cycle=10)
+        self._min_range, self._max_range = data.min_range, data.max_range
+        self._threads = max(1, odometry.max_num_threads)
+        self._iterations = odometry.vgicp_max_iterations
+        self._num_neighbors = odometry.num_neighbors
+        self._deskewer = Deskewer(odometry.max_num_threads)
+        self._deskew = data.deskew
+        self.last_pose = np.eye(4)
+        self.last_delta = np.eye(4)
+        self._empty = True
+
+    def _source(self, points: np.ndarray):
+        import small_gicp
+
+        r2 = np.einsum("ij,ij->i", points, points)
+        keep = (r2 > self._min_range**2) & (r2 < self._max_range**2)
+        cloud, _ = small_gicp.preprocess_points(
+            np.ascontiguousarray(points[keep], dtype=np.float64), downsampling_resolution=self._voxel,
+            num_neighbors=self._num_neighbors, num_threads=self._threads)
+        return cloud
+
+    def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
+        """As `KissOdometry.register`."""
+        import small_gicp
+
+        if timestamps is not None and self._deskew and len(timestamps) == len(points):
+            points = self._deskewer.to_mid_sweep(points, timestamps, self.last_delta)
+        source = self._source(points)
+        guess = self.last_pose @ self.last_delta
+        if self._empty or source.size() == 0:
+            new_pose = guess
+        else:
+            sigma = self._threshold.get_threshold()
+            # KISS-ICP's gate (3 sigma), but never under a voxel: points lie up to a voxel from its mean
+            gate = max(3.0 * sigma, self._voxel)
+            result = small_gicp.align(self._map, source, guess, max_correspondence_distance=gate,
+                                      num_threads=self._threads, max_iterations=self._iterations)
+            new_pose = geometry.orthonormalize(np.asarray(result.T_target_source))
+            self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
+        if source.size():
+            self._map.insert(source, new_pose)
+            self._empty = False
+        self.last_delta = geometry.inv(self.last_pose) @ new_pose
+        self.last_pose = new_pose
+        return OdometryResult(new_pose.copy(), points, float(self._threshold.get_threshold()))
+
+    def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """As `KissOdometry.prime`."""
+        scans = [(points, geometry.orthonormalize(T)) for points, T in scans]
+        for points, T in scans:
+            source = self._source(points)
+            if source.size():
+                self._map.insert(source, T)
+                self._empty = False
+        if scans:
+            self.last_pose = scans[-1][1].copy()
+            self.last_delta = geometry.inv(scans[-2][1]) @ scans[-1][1] if len(scans) > 1 else np.eye(4)
+
+
+ODOMETRY_KINDS = {"kiss-icp": KissOdometry, "vgicp": VgicpOdometry}
+
+
+def make_odometry(data: DataConfig, odometry: OdometryConfig) -> KissOdometry | VgicpOdometry:
+    """The odometry `odometry.kind` names."""
+    return ODOMETRY_KINDS[odometry.kind](data, odometry)
 
 
 def azimuth_timestamps(points: np.ndarray) -> np.ndarray:

@@ -1,10 +1,11 @@
-"""KISS-ICP in its own process, a few scans ahead of the back-end.
+"""The odometry (`odometry.kind`: KISS-ICP or its VGICP variant) in its own process, a few scans
+ahead of the back-end.
 
 KISS-ICP's and small_gicp's Python bindings hold the GIL (two threads running KISS-ICP take twice
 the time of one), so the back-end (local maps, descriptors, ICP verification, iSAM2) can only run
 beside the odometry in another process. The worker registers scans in the order they are
-submitted and hands results back in that order: the poses are those of an in-process
-`KissOdometry` fed the same scans (up to the round-off of KISS-ICP's parallel sums, ~1e-13 m).
+submitted and hands results back in that order: the poses are those of the same odometry in
+this process fed the same scans (up to the round-off of parallel sums, ~1e-13 m).
 
 `InlineOdometry` is the same interface without a process (the library default, and the
 fallback when the worker cannot start).
@@ -26,24 +27,38 @@ import numpy as np
 
 from slam.config import DataConfig, OdometryConfig
 from slam.errors import SlamError
-from slam.odometry import KissOdometry, OdometryResult
+from slam.odometry import OdometryResult, make_odometry
 
 logger = logging.getLogger(__name__)
 
 _POLL_S = 0.5  # how often a waiting back-end checks that the worker is still alive
 
 
+def _register(model, points: np.ndarray, timestamps: np.ndarray | None,
+              reduction: tuple[float, float] | None) -> OdometryResult:
+    """model.register, then only the deskewed points an accumulated local map keeps when
+    `reduction` = (max_range, voxel_size) is given (`local_map.scan_subset`)."""
+    out = model.register(points, timestamps)
+    if reduction is None:
+        return out
+    from slam.local_map import scan_subset
+
+    kept = scan_subset(out.points, *reduction)
+    return OdometryResult(out.T_world_scan, out.points[kept], out.sigma, kept)
+
+
 class InlineOdometry:
     """`submit` registers at once; `result` returns the results in submission order with the
-    seconds each registration took."""
+    seconds each registration took. reduction: see `_register`."""
 
-    def __init__(self, data: DataConfig, odometry: OdometryConfig):
-        self._odometry = KissOdometry(data, odometry)
+    def __init__(self, data: DataConfig, odometry: OdometryConfig, reduction: tuple[float, float] | None = None):
+        self._odometry = make_odometry(data, odometry)
+        self._reduction = reduction
         self._done: deque[tuple[OdometryResult, float]] = deque()
 
     def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
         start = time.perf_counter()
-        out = self._odometry.register(points, timestamps)
+        out = _register(self._odometry, points, timestamps, self._reduction)
         self._done.append((out, time.perf_counter() - start))
 
     def result(self) -> tuple[OdometryResult, float]:
@@ -60,18 +75,19 @@ class InlineOdometry:
         pass
 
 
-def _serve(conn, data: dict, odometry: dict) -> None:
-    """The worker's loop: ("scan", points, times) -> ("ok", T, points, sigma, seconds);
+def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> None:
+    """The worker's loop: ("scan", points, times) -> ("ok", T, points, sigma, kept, seconds);
     ("prime", scans) -> nothing; None -> exit. An exception is sent back as ("error", text)."""
     try:
-        kiss = KissOdometry(DataConfig(**data), OdometryConfig(**odometry))
+        model = make_odometry(DataConfig(**data), OdometryConfig(**odometry))
+        reduction = None if reduction is None else tuple(reduction)
         while (msg := conn.recv()) is not None:
             if msg[0] == "prime":
-                kiss.prime(msg[1])
+                model.prime(msg[1])
                 continue
             start = time.perf_counter()
-            out = kiss.register(msg[1], msg[2])
-            conn.send(("ok", out.T_world_scan, out.points, out.sigma, time.perf_counter() - start))
+            out = _register(model, msg[1], msg[2], reduction)
+            conn.send(("ok", out.T_world_scan, out.points, out.sigma, out.kept, time.perf_counter() - start))
     except EOFError:  # the parent went away
         return
     except BaseException:  # noqa: BLE001 - everything goes back to the parent, which raises it
@@ -79,14 +95,14 @@ def _serve(conn, data: dict, odometry: dict) -> None:
 
 
 class BackgroundOdometry:
-    """KISS-ICP in a child process (`python -m slam.odometry_worker`, so the caller's script is
+    """The odometry in a child process (`python -m slam.odometry_worker`, so the caller's script is
     never re-imported, guarded or not). `submit` does not wait (a thread sends the scans),
     `result` waits for the oldest; the caller bounds how many are in flight (each holds its
     scan twice, as sent and as deskewed)."""
 
-    def __init__(self, data: DataConfig, odometry: OdometryConfig):
+    def __init__(self, data: DataConfig, odometry: OdometryConfig, reduction: tuple[float, float] | None = None):
         self._conn, theirs = mp.Pipe()
-        args = json.dumps({"data": data.model_dump(), "odometry": odometry.model_dump()})
+        args = json.dumps({"data": data.model_dump(), "odometry": odometry.model_dump(), "reduction": reduction})
         try:
             self._process = subprocess.Popen([sys.executable, "-m", "slam.odometry_worker", str(theirs.fileno()), args],
                                              pass_fds=[theirs.fileno()])
@@ -141,8 +157,8 @@ class BackgroundOdometry:
             self.close()
             raise SlamError(f"the odometry worker failed:\n{msg[1]}")
         self.in_flight -= 1
-        _, T, points, sigma, seconds = msg
-        return OdometryResult(T, points, sigma), seconds
+        _, T, points, sigma, kept, seconds = msg
+        return OdometryResult(T, points, sigma, kept), seconds
 
     def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
         self._outbox.put(("prime", scans))
@@ -165,15 +181,16 @@ class BackgroundOdometry:
         self._conn.close()
 
 
-def get_odometry_worker(data: DataConfig, odometry: OdometryConfig, background: bool):
+def get_odometry_worker(data: DataConfig, odometry: OdometryConfig, background: bool,
+                        reduction: tuple[float, float] | None = None):
     """BackgroundOdometry when `background` (falls back to InlineOdometry, with a warning, if
-    the process cannot start), else InlineOdometry."""
+    the process cannot start), else InlineOdometry. reduction: see `_register`."""
     if background:
         try:
-            return BackgroundOdometry(data, odometry)
+            return BackgroundOdometry(data, odometry, reduction)
         except OSError as e:
-            logger.warning("odometry worker process not started (%s): KISS-ICP runs in this process", e)
-    return InlineOdometry(data, odometry)
+            logger.warning("odometry worker process not started (%s): the odometry runs in this process", e)
+    return InlineOdometry(data, odometry, reduction)
 
 
 if __name__ == "__main__":  # the worker process: fd of its end of the pipe, configs as JSON
@@ -182,4 +199,4 @@ if __name__ == "__main__":  # the worker process: fd of its end of the pipe, con
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops this worker
     _config = json.loads(sys.argv[2])
-    _serve(Connection(int(sys.argv[1])), _config["data"], _config["odometry"])
+    _serve(Connection(int(sys.argv[1])), _config["data"], _config["odometry"], _config.get("reduction"))

@@ -46,11 +46,11 @@ def sweep_times(frame: Frame, azimuth_times: bool) -> np.ndarray | None:
 
 
 class SlamPipeline:
-    """Feed scans in order with `process_scan` (KISS-ICP odometry) or `process_pose` (poses from
+    """Feed scans in order with `process_scan` (our odometry, `odometry.kind`) or `process_pose` (poses from
     an odometry of your own); read poses at any time.
 
     Frames: every pose is T_world_sensor (4x4). The world is the odometry's world frame (the
-    first scan's sensor frame for KISS-ICP); with a saved `session`, it becomes the session's map
+    first scan's sensor frame for our odometry); with a saved `session`, it becomes the session's map
     frame once enough loops into the map agree (`aligned`), and stays the odometry's until then.
     """
 
@@ -59,13 +59,13 @@ class SlamPipeline:
         """azimuth_times: derive per-point times from azimuth for frames without them (see
         `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset.
         session: a saved map to close loops into; it stays fixed, this run is joined to it.
-        background_odometry: run KISS-ICP in a worker process (slam.odometry_worker), so that
+        background_odometry: run the odometry in a worker process (slam.odometry_worker), so that
         `submit_scan` can go ahead of `complete_scan`; call `close` at the end."""
         self.config = config
         self.azimuth_times = azimuth_times
         self.background_odometry = background_odometry
         self.timer = StageTimer()
-        self._worker = None  # KISS-ICP (inline or in a worker process), made on the first scan
+        self._worker = None  # the odometry (inline or in a worker process), made on the first scan
         self._deskewer: Deskewer | None = None  # for external odometry, made when first needed
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.local_map = get_local_map(config.local_map)
@@ -96,9 +96,11 @@ class SlamPipeline:
 
     @property
     def odometry(self):
-        """The KISS-ICP worker (`slam.odometry_worker`): submit scans, take results in order."""
+        """The odometry worker (`slam.odometry_worker`): submit scans, take results in order."""
         if self._worker is None:
-            self._worker = get_odometry_worker(self.config.data, self.config.odometry, self.background_odometry)
+            # an accumulated local map keeps a voxel subset of each scan: the odometry sends only that
+            self._worker = get_odometry_worker(self.config.data, self.config.odometry, self.background_odometry,
+                                               getattr(self.local_map, "scan_reduction", None))
         return self._worker
 
     def close(self) -> None:
@@ -115,23 +117,24 @@ class SlamPipeline:
         return sweep_times(frame, self.azimuth_times)
 
     def process_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
-        """Register one scan (sensor frame) with KISS-ICP, update the keyframe graph, close loops."""
+        """Register one scan (sensor frame) with the odometry (`odometry.kind`), update the keyframe graph, close loops."""
         self.submit_scan(frame)
         return self.complete_scan(index, frame, stamp)
 
     def submit_scan(self, frame: Frame) -> None:
-        """Hand the next scan to KISS-ICP; with background odometry it registers while the
+        """Hand the next scan to the odometry; with background odometry it registers while the
         back-end works on earlier scans. Each submitted scan is then passed, in the same order,
         to `complete_scan` (at most `odometry.max_ahead` may wait)."""
         self.odometry.submit(frame.points, self._sweep_times(frame))
 
     def complete_scan(self, index: int, frame: Frame, stamp: float) -> ScanResult:
-        """The oldest submitted scan (this `frame`): take its KISS-ICP pose (waiting for it if
+        """The oldest submitted scan (this `frame`): take its odometry pose (waiting for it if
         need be), update the keyframe graph, close loops."""
         with self.timer("odometry_wait"):
             odom, seconds = self.odometry.result()
         self.timer.add("odometry", seconds)
-        return self._add(index, stamp, odom.T_world_scan, odom.points, frame.labels, odom.sigma)
+        labels = frame.labels if odom.kept is None or frame.labels is None else frame.labels[odom.kept]
+        return self._add(index, stamp, odom.T_world_scan, odom.points, labels, odom.sigma)
 
     def process_pose(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray,
                      covariance: np.ndarray | None = None, jump: bool = False) -> ScanResult:

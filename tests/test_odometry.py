@@ -5,17 +5,19 @@ compared loosely: KISS-ICP starts from a zero-velocity prior and is short by ~16
 five frames (measured: 0.72 m end-point error after 4.3 m of travel).
 """
 import numpy as np
+import pytest
 
 from slam import geometry
 from slam.config import SlamConfig
 from slam.datasets import get_dataset
-from slam.odometry import KissOdometry
+from slam.odometry import make_odometry
 
 
-def test_kiss_icp_on_real_kitti00(real_kitti00):
+@pytest.mark.parametrize("kind", ["kiss-icp", "vgicp"])
+def test_odometry_on_real_kitti00(real_kitti00, kind):
     ds = get_dataset("kitti", real_kitti00, sequence="00")
-    cfg = SlamConfig()
-    odometry = KissOdometry(cfg.data, cfg.odometry)
+    cfg = SlamConfig(odometry={"kind": kind})
+    odometry = make_odometry(cfg.data, cfg.odometry)
     poses = [odometry.register(ds[i].points, ds[i].timestamps).T_world_scan for i in range(6)]
     gt = geometry.inv(ds.gt_poses[0]) @ ds.gt_poses[:6]
     travelled_gt = np.linalg.norm(gt[5][:3, 3])

@@ -67,3 +67,29 @@ def test_run_with_background_odometry_matches_the_inline_run(world, tmp_path):
     np.testing.assert_allclose(odo_bg, odo_in, atol=1e-5)
     np.testing.assert_allclose(poses_bg, poses_in, atol=1e-4)
     assert s_bg.num_keyframes == s_in.num_keyframes and s_bg.loops_accepted == s_in.loops_accepted
+
+
+def test_the_reduced_scan_gives_the_same_local_map(world):
+    """The odometry sends only the voxel subset an accumulated map keeps: the map is unchanged."""
+    from slam.local_map import AccumulatedLocalMap
+
+    cfg = load_config(None, odometry={"max_num_threads": 1})  # one thread: the two runs give the same bits
+    ds = get_dataset("kitti", world, sequence="00")
+    full_map, reduced_map = (AccumulatedLocalMap(20.0, 10, 0.3, 30.0) for _ in range(2))
+    full = InlineOdometry(cfg.data, cfg.odometry)
+    reduced = InlineOdometry(cfg.data, cfg.odometry, reduction=reduced_map.scan_reduction)
+    labels = np.arange(len(ds[0].points))
+    for i in range(3):
+        f = ds[i]
+        lab = labels[: len(f.points)]
+        full.submit(f.points, sweep_times(f, True))
+        reduced.submit(f.points, sweep_times(f, True))
+        a, _ = full.result()
+        b, _ = reduced.result()
+        assert b.kept is not None and 0 < len(b.points) < len(a.points)
+        np.testing.assert_array_equal(b.points, a.points[b.kept])
+        full_map.add_scan(a.T_world_scan, a.points, lab)
+        reduced_map.add_scan(b.T_world_scan, b.points, lab[b.kept])
+    for x, y in zip(full_map._scans, reduced_map._scans):
+        np.testing.assert_array_equal(x.points, y.points)
+        np.testing.assert_array_equal(x.labels, y.labels)
