@@ -160,10 +160,13 @@ class VerificationConfig(Section):
                                             "downsampled to this (m; None: on the GICP input)")
     coarse_min_inlier_fraction: float = Field(0.2, ge=0, le=1, description="skip a guess from which fewer query "
                                               "points than this lie within the first ICP gate of the match map (no overlap)")
+    fine_first_fraction: float = Field(0.8, ge=0, le=1, description="a guess that already puts this fraction of "
+                                       "the query within the final gate of the match map tries GICP alone first, the "
+                                       "point-to-plane stages only if that fails (0: always all stages)")
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
     coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
-    num_threads: int = Field(1, ge=1, description="small_gicp threads; 1 leaves the other core to KISS-ICP's worker "
-                             "(full demo: 4.04 scans/s against 3.74 with 2)")
+    num_threads: int = Field(2, ge=1, description="small_gicp threads: the odometry worker leaves time on the "
+                             "other core (full demo: 7.21 scans/s against 6.40 with 1)")
     inlier_distance: float = Field(0.5, gt=0, description="a point within this (m) of the other map is an inlier")
     min_fitness: float = Field(0.5, ge=0, le=1, description="accept only above this inlier fraction")
     max_rmse: float = Field(0.35, gt=0, description="accept only below this inlier RMSE (m)")

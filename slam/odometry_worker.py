@@ -121,7 +121,7 @@ class BackgroundOdometry:
             msg = self._outbox.get()
             try:
                 self._conn.send(msg)
-            except OSError:  # the worker is gone; result() says why
+            except (OSError, TypeError, ValueError):  # the worker is gone (result() says why) or close() closed the pipe
                 return
             if msg is None:
                 return

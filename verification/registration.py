@@ -76,6 +76,9 @@ class Registration:
     coarse_min_inlier_fraction: skip a guess from which fewer source points than this fraction lie
         within the first stage's gate of the target (the maps do not overlap there: ICP could only
         fail, slowly); the output then has converged False and no inliers.
+    fine_first_fraction: `fine_ready` is true when at least this fraction of the source lies
+        within the final gate of the target at the guess (0: never); the verifier then tries the
+        final stage alone first (the guess of a keyframe next to an accepted loop is that good).
     """
 
     def __init__(
@@ -90,6 +93,7 @@ class Registration:
         max_iterations: int = 30,
         num_threads: int = 2,
         coarse_min_inlier_fraction: float = 0.2,
+        fine_first_fraction: float = 0.0,
     ):
         for kind in (registration_type, coarse_registration_type):
             if kind not in REGISTRATION_TYPES:
@@ -106,6 +110,7 @@ class Registration:
         self.max_iterations = max_iterations
         self.num_threads = num_threads
         self.coarse_min_inlier_fraction = coarse_min_inlier_fraction
+        self.fine_first_fraction = fine_first_fraction
 
     def prepare(self, points: np.ndarray, voxel_size: float | None = None) -> PreparedCloud:
         """Downsample (N,3) points (metres) to `voxel_size` (default the GICP input's) and
@@ -127,8 +132,16 @@ class Registration:
             prepared.coarse = self.prepare(prepared.points, self.coarse_voxel_size)
         return prepared.coarse
 
-    def align_prepared(self, source: PreparedCloud, target: PreparedCloud, T_init: np.ndarray) -> RegistrationOutput:
-        """Align a prepared source onto a prepared target from T_init (T_target_source guess)."""
+    def fine_ready(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray) -> bool:
+        """Whether the guess T already puts `fine_first_fraction` of the source within the final gate."""
+        return (self.fine_first_fraction > 0 and bool(self.coarse_correspondence_distances)
+                and self.near_fraction(source, target, T, gate=self.max_correspondence_distance)
+                >= self.fine_first_fraction)
+
+    def align_prepared(self, source: PreparedCloud, target: PreparedCloud, T_init: np.ndarray,
+                       coarse: bool = True) -> RegistrationOutput:
+        """Align a prepared source onto a prepared target from T_init (T_target_source guess);
+        coarse=False runs the final stage alone."""
         import small_gicp
 
         T = np.asarray(T_init, dtype=np.float64)
@@ -138,8 +151,9 @@ class Registration:
                          self.first_gate)
             return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"))
         result = None
-        coarse = (self.coarse(source), self.coarse(target)) if self.coarse_correspondence_distances else None
-        stages = [(gate, self.coarse_registration_type, coarse) for gate in self.coarse_correspondence_distances]
+        gates = self.coarse_correspondence_distances if coarse else ()
+        clouds = (self.coarse(source), self.coarse(target)) if gates else None
+        stages = [(gate, self.coarse_registration_type, clouds) for gate in gates]
         for gate, kind, (src, tgt) in (*stages, (self.max_correspondence_distance, self.registration_type,
                                                  (source, target))):
             result = small_gicp.align(
@@ -159,13 +173,15 @@ class Registration:
         """Correspondence gate (m) of the first stage."""
         return (self.coarse_correspondence_distances or (self.max_correspondence_distance,))[0]
 
-    def near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, samples: int = 2000) -> float:
-        """Fraction of (a strided subset of) source points within the first stage's gate of the target at T."""
+    def near_fraction(self, source: PreparedCloud, target: PreparedCloud, T: np.ndarray, samples: int = 2000,
+                      gate: float | None = None) -> float:
+        """Fraction of (a strided subset of) source points within `gate` (default: the first
+        stage's) of the target at T."""
         pts = source.points[:: max(1, len(source) // samples)]
         if len(pts) == 0 or len(target) == 0:
             return 0.0
         _, sq = target.tree.batch_nearest_neighbor_search(transform_points(T, pts), num_threads=self.num_threads)
-        return float(np.mean(np.asarray(sq) <= self.first_gate**2))
+        return float(np.mean(np.asarray(sq) <= (gate or self.first_gate) ** 2))
 
     def align(self, source_points: np.ndarray, target_points: np.ndarray, T_init: np.ndarray) -> RegistrationOutput:
         """Pose of the source (query) cloud in the target (match) frame; (N,3) and (M,3) points in metres."""

@@ -128,11 +128,17 @@ class Verifier:
         src_pts, src_normals = src.points, src.normals
         best = None
         tried = {}
+        def attempt(T_guess: np.ndarray, coarse: bool):
+            out = self.registration.align_prepared(src, tgt, T_guess, coarse=coarse)
+            m = self.acceptance.metrics(transform_points(out.T, src_pts), target, src_normals @ out.T[:3, :3].T)
+            return (out, m, *self._gate(out, T_guess, m))
+
         for name, T_guess in guesses:
-            out = self.registration.align_prepared(src, tgt, T_guess)
-            R = out.T[:3, :3]
-            m = self.acceptance.metrics(transform_points(out.T, src_pts), target, src_normals @ R.T)
-            ok, reason = self._gate(out, T_guess, m)
+            # a guess that already overlaps well tries the final stage alone; the coarse stages only if that fails
+            fine_first = self.registration.fine_ready(src, tgt, T_guess)
+            out, m, ok, reason = attempt(T_guess, coarse=not fine_first)
+            if fine_first and not ok:
+                out, m, ok, reason = attempt(T_guess, coarse=True)
             tried[name] = {"fitness": m.fitness, "rmse": m.rmse, "overlap": m.overlap,
                            "structure_fitness": m.structure_fitness, "reason": reason}
             logger.debug("guess %s: fitness %.2f rmse %.3f overlap %.2f -> %s", name, m.fitness, m.rmse, m.overlap, reason)
