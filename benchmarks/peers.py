@@ -1,4 +1,4 @@
-"""Peers on the same sequence: pse-slam, KISS-ICP alone (its odometry), and KISS-SLAM.
+"""Peers on the same sequence: pse-slam, its odometry alone, KISS-ICP alone, and KISS-SLAM.
 
     python benchmarks/peers.py [DATA] [--sequence 00] [--scans 300] [--peers-venv /tmp/peers]
 
@@ -64,11 +64,13 @@ def run_pse_slam(dataset, cfg, n: int, out: Path) -> dict:
             "ate_odometry_m": m["trajectory"]["before"]["ate_rmse_m"], "loops": summary.loops_accepted}
 
 
-def run_kiss_icp(dataset, cfg, n: int) -> dict:
-    """KISS-ICP alone, through the wrapper pse-slam uses (same settings, same mid-sweep deskew)."""
+def run_odometry(dataset, cfg, n: int, kind: str) -> dict:
+    """One odometry kind alone (vgicp: ours; kiss-icp: KISS-ICP), through the wrapper pse-slam
+    uses (same settings, same mid-sweep deskew)."""
     from slam.bench_pipeline import odometry_baseline
 
-    timing, poses = odometry_baseline(dataset, cfg, n)
+    timing, poses = odometry_baseline(dataset, cfg.model_copy(update={"odometry": cfg.odometry.model_copy(
+        update={"kind": kind})}), n)
     return {"wall_s": timing["wall_s"], "ate_m": _ate(dataset.gt_poses, poses)}
 
 
@@ -132,7 +134,10 @@ def main(argv: list[str] | None = None) -> dict:
     n = min(args.scans, len(dataset))
     out = args.output or Path("results/peers") / time.strftime("%Y%m%d_%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
-    rows = {"pse-slam": run_pse_slam(dataset, cfg, n, out), "kiss-icp (odometry)": run_kiss_icp(dataset, cfg, n)}
+    rows = {"pse-slam": run_pse_slam(dataset, cfg, n, out),
+            f"{cfg.odometry.kind} (our odometry)": run_odometry(dataset, cfg, n, cfg.odometry.kind)}
+    if cfg.odometry.kind != "kiss-icp":
+        rows["kiss-icp (odometry)"] = run_odometry(dataset, cfg, n, "kiss-icp")
     py, why = _peers_python(args.peers_venv, not args.no_install)
     if py is None:
         print(f"kiss-slam skipped: {why}")

@@ -9,7 +9,7 @@ own reference place; references are ranked by the method's own `distance()` with
 
 With `local_maps` set (`--local-maps dom,accumulate,scan`), every map comes from a drive pass instead
 (slam/simulation/drive.py): scans every metre from 10 m + half a window before the place to half a
-window after it, with moving cars on the road, registered by KISS-ICP; each local-map kind is fed
+window after it, with moving cars on the road, registered by the odometry; each local-map kind is fed
 the same scans, odometry poses and uncertainties, and builds the place's map at the centre scan as
 the SLAM run does. Rows are then named `method@kind`.
 
@@ -394,7 +394,7 @@ def _describe_pass(seed: int, world, places: np.ndarray, pass_: Pass, descriptor
 
 
 def drive_local_maps(world, scene, s: float, rng: np.random.Generator, turn_deg: float, setup: BenchSetup) -> dict:
-    """{kind: LocalMap} of the place at arc s: a drive pass (with traffic) registered by KISS-ICP,
+    """{kind: LocalMap} of the place at arc s: a drive pass (with traffic) registered by the odometry,
     every kind fed the same scans, odometry poses and uncertainties, built at the centre scan."""
     from slam.config import load_config
     from slam.local_map import get_local_map
@@ -488,7 +488,7 @@ def protocol_text(setup: BenchSetup) -> str:
     maps = ("local maps: 5 scans at -8..8 m around the place" if not setup.local_maps else
             f"local maps {list(setup.local_maps)} from a drive pass (scans every {DRIVE_STEP_M:g} m from "
             f"{DRIVE_WARMUP_M:g} m + half a window before the place to half a window after, {setup.drive_cars} "
-            f"moving cars, KISS-ICP poses), built at the centre scan")
+            f"moving cars, odometry poses), built at the centre scan")
     return (f"{maps}; place recognition on synthetic worlds {list(setup.seeds)} (never trained on), places >= "
             f"{setup.spacing_m:g} m apart ({most} per world); reference pass: turn 0, "
             f"cars of pass 0; query cells: shift {list(setup.shifts_m)} m along the route (sign drawn per place) "

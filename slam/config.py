@@ -160,9 +160,10 @@ class VerificationConfig(Section):
                                             "downsampled to this (m; None: on the GICP input)")
     coarse_min_inlier_fraction: float = Field(0.2, ge=0, le=1, description="skip a guess from which fewer query "
                                               "points than this lie within the first ICP gate of the match map (no overlap)")
-    fine_first_fraction: float = Field(0.8, ge=0, le=1, description="a guess that already puts this fraction of "
+    fine_first_fraction: float = Field(0.0, ge=0, le=1, description="a guess that already puts this fraction of "
                                        "the query within the final gate of the match map tries GICP alone first, the "
-                                       "point-to-plane stages only if that fails (0: always all stages)")
+                                       "point-to-plane stages only if that fails (0: always all stages). 0.8: 20 % "
+                                       "less ICP time, but one more wrong loop in the car park (a row off)")
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
     coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
     num_threads: int = Field(2, ge=1, description="small_gicp threads: the odometry worker leaves time on the "

@@ -131,6 +131,8 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | Non
     flat = (x * (int(y.max()) + 1) + y) * (int(z.max()) + 1) + z
     # np.unique(flat, return_index=True), 1.2-4x faster: an unstable sort, then the smallest
     # index of each run of equal keys (the same points, in the same voxel order)
+    if flat.size and int(flat.max()) < 2**31:  # int32 keys sort ~1.5x faster (a local map's span fits)
+        flat = flat.astype(np.int32)
     order = np.argsort(flat)
     ordered = flat[order]
     starts = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))

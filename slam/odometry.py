@@ -131,7 +131,7 @@ class VgicpOdometry:
         self._threads = max(1, odometry.max_num_threads)
         self._iterations = odometry.vgicp_max_iterations
         self._num_neighbors = odometry.num_neighbors
-        self._deskewer = Deskewer(odometry.max_num_threads)
+        self._deskewer = Deskewer(self._threads)  # one core: the back-end has the other
         self._deskew = data.deskew
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)

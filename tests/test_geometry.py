@@ -1,5 +1,6 @@
 """SE(3) helpers."""
 import numpy as np
+import pytest
 
 from slam import geometry as g
 
@@ -33,3 +34,15 @@ def test_voxel_downsample_keeps_one_point_per_voxel_with_its_label():
     kept, kept_labels, idx = g.voxel_downsample(pts, 1.0, labels)
     assert len(kept) == 3 and set(kept_labels) <= {1, 2, 3, 4}
     assert np.array_equal(pts[idx], kept) and np.array_equal(labels[idx], kept_labels)
+
+
+@pytest.mark.parametrize("span", [50.0, 5e5])  # int32 keys, and a span too wide for them
+def test_voxel_downsample_keeps_the_first_point_of_each_voxel(span):
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-span, span, (20000, 3))
+    pts[::3] = pts[1::3][: len(pts[::3])] + 0.01  # many shared voxels
+    voxel = 0.3
+    _, idx = g.voxel_downsample(pts, voxel)
+    keys = np.floor(pts / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)  # the reference: first index per voxel
+    assert np.array_equal(np.sort(idx), np.sort(first))

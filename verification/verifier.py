@@ -128,6 +128,7 @@ class Verifier:
         src_pts, src_normals = src.points, src.normals
         best = None
         tried = {}
+
         def attempt(T_guess: np.ndarray, coarse: bool):
             out = self.registration.align_prepared(src, tgt, T_guess, coarse=coarse)
             m = self.acceptance.metrics(transform_points(out.T, src_pts), target, src_normals @ out.T[:3, :3].T)
