@@ -107,7 +107,7 @@ class VgicpOdometry:
     registration: VGICP (small_gicp) against a Gaussian voxel map looks up one voxel per source
     point and its Gauss-Newton steps converge in a few iterations, where KISS-ICP's
     point-to-point ICP searches 27 voxels of up to 20 points for every source point, for ~15
-    iterations. Measured on the demo world: 3x faster for the same or lower drift
+    iterations. Measured on 8 synthetic worlds: 1.5-3x faster, the same or lower drift
     (`python benchmarks/odometry_kinds.py`).
 
     voxel_size: source downsampling and map voxel (m); map voxels not seen for `map_horizon`
