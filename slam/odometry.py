@@ -24,6 +24,13 @@ class OdometryResult:
     kept: np.ndarray | None = None  # when `points` is a subset of the scan: their indices in it (for labels)
 
 
+def _last_motion(scans: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(last pose, motion over the last step) of primed (points, T_world_scan) scans, for the
+    constant-velocity model."""
+    last = scans[-1][1].copy()
+    return last, (geometry.inv(scans[-2][1]) @ last if len(scans) > 1 else np.eye(4))
+
+
 class Deskewer:
     """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model."""
 
@@ -94,8 +101,7 @@ class KissOdometry:
             _, downsampled = kiss.voxelize(frame)
             kiss.local_map.update(downsampled, T)
         if scans:
-            kiss.last_pose = scans[-1][1].copy()
-            kiss.last_delta = geometry.inv(scans[-2][1]) @ scans[-1][1] if len(scans) > 1 else np.eye(4)
+            kiss.last_pose, kiss.last_delta = _last_motion(scans)
 
 
 class VgicpOdometry:
@@ -181,8 +187,7 @@ class VgicpOdometry:
                 self._map.insert(source, T)
                 self._empty = False
         if scans:
-            self.last_pose = scans[-1][1].copy()
-            self.last_delta = geometry.inv(scans[-2][1]) @ scans[-1][1] if len(scans) > 1 else np.eye(4)
+            self.last_pose, self.last_delta = _last_motion(scans)
 
 
 ODOMETRY_KINDS = {"kiss-icp": KissOdometry, "vgicp": VgicpOdometry}
