@@ -141,7 +141,6 @@ class VgicpOdometry:
         self._deskew = data.deskew
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
-        self._empty = True
 
     def _source(self, points: np.ndarray):
         import small_gicp
@@ -161,7 +160,7 @@ class VgicpOdometry:
             points = self._deskewer.to_mid_sweep(points, timestamps, self.last_delta)
         source = self._source(points)
         guess = self.last_pose @ self.last_delta
-        if self._empty or source.size() == 0:
+        if self._map.size() == 0 or source.size() == 0:  # the first scan, or nothing in range
             new_pose = guess
         else:
             sigma = self._threshold.get_threshold()
@@ -173,7 +172,6 @@ class VgicpOdometry:
             self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
         if source.size():
             self._map.insert(source, new_pose)
-            self._empty = False
         self.last_delta = geometry.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose
         return OdometryResult(new_pose.copy(), points, float(self._threshold.get_threshold()))
@@ -185,7 +183,6 @@ class VgicpOdometry:
             source = self._source(points)
             if source.size():
                 self._map.insert(source, T)
-                self._empty = False
         if scans:
             self.last_pose, self.last_delta = _last_motion(scans)
 
