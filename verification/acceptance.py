@@ -34,10 +34,13 @@ class AcceptanceMetrics:
 
 @dataclass
 class TargetIndex:
-    """A target cloud prepared once for metrics against several aligned sources."""
+    """A target cloud prepared once for metrics against several aligned sources.
+
+    tree: a scipy cKDTree of `points`, or a small_gicp KdTree of them (the one registration built).
+    """
 
     points: np.ndarray
-    tree: cKDTree | None
+    tree: object | None
     voxels: np.ndarray
     structure_tree: cKDTree | None = None
     num_structure: int = 0
@@ -59,6 +62,7 @@ class Acceptance:
     structure_max_normal_z: points whose unit normal has |n_z| below this count as structure.
     min_structure_fitness: gate on structure_fitness (skipped when no normals are given).
     min_points: each cloud needs at least this many points (and structure points) to be judged.
+    num_threads: KD-tree query workers.
     """
 
     def __init__(
@@ -71,6 +75,7 @@ class Acceptance:
         structure_max_normal_z: float = 0.7,
         min_structure_fitness: float = 0.4,
         min_points: int = 100,
+        num_threads: int = 1,
     ):
         self.inlier_distance = inlier_distance
         self.overlap_voxel = overlap_voxel
@@ -80,14 +85,19 @@ class Acceptance:
         self.structure_max_normal_z = structure_max_normal_z
         self.min_structure_fitness = min_structure_fitness
         self.min_points = min_points
+        self.num_threads = num_threads
 
     def _structure(self, normals: np.ndarray) -> np.ndarray:
         return np.abs(np.asarray(normals)[:, 2]) < self.structure_max_normal_z
 
-    def index_target(self, points: np.ndarray, normals: np.ndarray | None = None) -> TargetIndex:
-        """Prepare (M,3) target points (and their (M,3) unit normals, target frame) for `metrics`."""
+    def index_target(self, points: np.ndarray, normals: np.ndarray | None = None, tree=None) -> TargetIndex:
+        """Prepare (M,3) target points (and their (M,3) unit normals, target frame) for `metrics`.
+
+        tree: a small_gicp KdTree already built on exactly these points (reused, not rebuilt:
+        its multi-threaded search is also ~3x faster than cKDTree's here)."""
         points = np.asarray(points)
-        tree = cKDTree(points) if len(points) else None
+        if tree is None and len(points):
+            tree = cKDTree(points)
         index = TargetIndex(points, tree, voxel_keys(points, self.overlap_voxel))
         if normals is not None:
             structure = points[self._structure(normals)]
@@ -95,10 +105,18 @@ class Acceptance:
             index.structure_tree = cKDTree(structure) if len(structure) else None
         return index
 
-    def _fraction_near(self, tree: cKDTree | None, points: np.ndarray) -> tuple[float, np.ndarray]:
+    def _fraction_near(self, tree, points: np.ndarray) -> tuple[float, np.ndarray]:
+        """Inlier fraction of (N,3) points against a tree, and each point's distance (inf beyond
+        the inlier distance)."""
         if tree is None or len(points) == 0:
             return 0.0, np.full(len(points), np.inf)
-        dist, _ = tree.query(points, k=1, distance_upper_bound=self.inlier_distance)
+        if isinstance(tree, cKDTree):
+            dist, _ = tree.query(points, k=1, distance_upper_bound=self.inlier_distance, workers=self.num_threads)
+        else:  # small_gicp.KdTree
+            _, sq = tree.batch_nearest_neighbor_search(np.ascontiguousarray(points, dtype=np.float64),
+                                                       num_threads=self.num_threads)
+            sq = np.asarray(sq)
+            dist = np.where(sq <= self.inlier_distance ** 2, np.sqrt(sq), np.inf)
         return float(np.isfinite(dist).mean()), dist
 
     def metrics(self, source_aligned: np.ndarray, target: TargetIndex | np.ndarray,
