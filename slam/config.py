@@ -149,6 +149,9 @@ class LoopClosureConfig(Section):
                                       "them are not verified: no odometry drifts that far")
     exclusion_seconds: float = Field(30.0, ge=0, description="only entries older than this are searched")
     exclusion_keyframes: int = Field(50, ge=0, description="... and not within this many recent keyframes")
+    chain_keyframes: int = Field(3, ge=0, description="a query at most this many keyframes after an accepted loop in "
+                                 "the graph, against a match at most this many from that loop's, starts ICP from the "
+                                 "loop's pose carried over with the odometry (verification.fine_first_fraction); 0: off")
 
 
 class VerificationConfig(Section):
@@ -160,10 +163,10 @@ class VerificationConfig(Section):
                                             "downsampled to this (m; None: on the GICP input)")
     coarse_min_inlier_fraction: float = Field(0.2, ge=0, le=1, description="skip a guess from which fewer query "
                                               "points than this lie within the first ICP gate of the match map (no overlap)")
-    fine_first_fraction: float = Field(0.0, ge=0, le=1, description="a guess that already puts this fraction of "
-                                       "the query within the final gate of the match map tries GICP alone first, the "
-                                       "point-to-plane stages only if that fails (0: always all stages). 0.8: 20 % "
-                                       "less ICP time, but one more wrong loop in the car park (a row off)")
+    fine_first_fraction: float = Field(0.5, ge=0, le=1, description="a guess carried over from an accepted loop "
+                                       "(loop_closure.chain_keyframes) that puts this fraction of the query within the "
+                                       "final gate of the match map tries GICP alone first, the point-to-plane stages "
+                                       "only if that fails (0: always all stages)")
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
     coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
     num_threads: int = Field(2, ge=1, description="small_gicp threads: the odometry worker leaves time on the "

@@ -12,7 +12,7 @@ from loopclosure.types import LoopCandidate
 from slam.config import LoopClosureConfig, VerificationConfig
 from slam.keyframes import Keyframe
 from slam.timing import StageTimer
-from verification.initial_guess import graph_guess, initial_guesses
+from verification.initial_guess import chain_guess, graph_guess, initial_guesses
 from verification.types import VerificationResult
 from verification.verifier import get_verifier
 
@@ -73,6 +73,7 @@ class LoopCloser:
         self.first_id = 0  # ids below are a saved map's keyframes
         self.implausible = 0  # candidates skipped: farther in the graph than the odometry can drift
         self.stored = None  # slam.resume.ResumeState: ICP results of a resumed run, used instead of ICP
+        self.last_loop: LoopRecord | None = None  # the latest accepted loop within this run (chain_guess)
 
     def add_map(self, session) -> None:
         """Make a saved session's keyframes (slam.session.Session) searchable by every query,
@@ -109,8 +110,23 @@ class LoopCloser:
             if not self._plausible(kf, self.keyframes[cand.match], graph_pose, same_frame):
                 self.implausible += 1
                 continue
-            records.append(self._verify(kf, cand, graph_pose, same_frame))
+            rec = self._verify(kf, cand, graph_pose, same_frame)
+            records.append(rec)
+            if rec.result.accepted and not rec.in_map:
+                self.last_loop = rec
         return records
+
+    def _chained(self, kf: Keyframe, match: Keyframe, graph_pose) -> np.ndarray | None:
+        """T_match_query carried over from the latest accepted loop (`chain_guess`) when it is
+        near in both keyframe sequences (chain_keyframes) and still trusted: accepted by ICP in
+        this query, or in the graph (the pipeline sets its handle) for an earlier one. None otherwise."""
+        loop, k = self.last_loop, self.config.chain_keyframes
+        if (k == 0 or loop is None or match.id < self.first_id or kf.id - loop.query > k
+                or abs(match.id - loop.match) > k or not loop.result.accepted
+                or (loop.query != kf.id and loop.handle is None)):
+            return None
+        return chain_guess(loop.result.T_match_query, graph_pose(loop.query), graph_pose(loop.match),
+                           graph_pose(kf.id), graph_pose(match.id))
 
     def _plausible(self, kf: Keyframe, match: Keyframe, graph_pose, same_frame) -> bool:
         """Whether the graph puts the two keyframes near enough for the odometry's drift to
@@ -126,12 +142,13 @@ class LoopCloser:
         match = self.keyframes[cand.match]
         known = same_frame is None or same_frame(match.id)
         T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id)) if known else None
+        chained = self._chained(kf, match, graph_pose) if known else None
         result = None
         if self.stored is not None and match.id >= self.first_id:
             result = self.stored.result(kf.scan, match.scan)
         if result is None:
             with self.timer("verification"):
-                result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw),
+                result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw, chained),
                                               keys=(kf.id, match.id))
         logger.debug("loop %d->%d d=%.3f: %s", kf.id, match.id, cand.distance, result.reason)
         return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result,

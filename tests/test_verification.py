@@ -9,7 +9,7 @@ from loopclosure.types import LocalMap
 from slam.geometry import inv, make, pose_error, rot_z
 from test_scan_context import local_map, make_scene
 from verification.acceptance import Acceptance, AcceptanceMetrics
-from verification.initial_guess import graph_guess, initial_guesses
+from verification.initial_guess import CHAIN, chain_guess, graph_guess, initial_guesses
 from verification.registration import Registration
 from verification.verifier import Verifier, get_verifier
 
@@ -156,3 +156,60 @@ def test_degenerate_registration_is_rejected():
         off = get_verifier(defaults, min_information_ratio=0.0, min_structure_fitness=0.0).verify(
             query, match, initial_guesses(T))
         assert off.accepted, off.reason
+
+
+def test_chain_guess_carries_an_accepted_loop_over_the_drift():
+    """The graph's poses of the query side drifted 3 m / 8 deg from the match side's; the loop
+    (q', m') measured the true relative pose. The chained guess of the next pair (q, m) is
+    exact, the graph's own guess is off by the drift."""
+    rng = np.random.default_rng(0)
+    true = {k: make(rot_z(rng.uniform(-3, 3)), rng.uniform(-20, 20, 3)) for k in ("q0", "q", "m0", "m")}
+    drift = make(rot_z(np.radians(8.0)), [3.0, -1.0, 0.2])
+    graph = {k: (drift @ T if k.startswith("q") else T) for k, T in true.items()}
+    loop = inv(true["m0"]) @ true["q0"]
+    T = chain_guess(loop, graph["q0"], graph["m0"], graph["q"], graph["m"])
+    want = inv(true["m"]) @ true["q"]
+    dt, dr = pose_error(want, T)
+    assert dt < 1e-9 and dr < 1e-7
+    assert pose_error(want, graph_guess(graph["q"], graph["m"]))[0] > 1.0
+    names = [n for n, _ in initial_guesses(graph_guess(graph["q"], graph["m"]), yaw=0.3, chained=T)]
+    assert names[0] == CHAIN and "graph" in names
+
+
+class _StageSpy(Registration):
+    """Records the `coarse` flag of every alignment."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.calls: list[bool] = []
+
+    def align_prepared(self, source, target, T_init, coarse=True):
+        self.calls.append(coarse)
+        return super().align_prepared(source, target, T_init, coarse=coarse)
+
+
+def test_a_chained_guess_runs_the_final_stage_alone(world, match_map):
+    T_true = make(rot_z(np.radians(12.0)), [1.2, -0.6, 0.0])
+    query = local_map(world, T_true)
+    near = make(rot_z(np.radians(12.3)), [1.25, -0.58, 0.0])  # a loop's carried-over pose: centimetres off
+    for name, coarse in ((CHAIN, [False]), ("graph", [True])):
+        spy = _StageSpy()
+        res = Verifier(spy).verify(query, match_map, [(name, near)])
+        assert res.accepted and res.initial_guess == name
+        assert spy.calls == coarse, (name, spy.calls)
+        assert pose_error(T_true, res.T_match_query)[0] < 0.05
+    spy = _StageSpy(fine_first_fraction=0.0)  # off
+    Verifier(spy).verify(query, match_map, [(CHAIN, near)])
+    assert spy.calls == [True]
+
+
+def test_a_chained_guess_that_fails_falls_back_to_the_others(world, match_map):
+    """A chain from a wrong loop (6 m, 60 deg off) fails, alone and with the coarse stages (the
+    ground overlaps anywhere, so GICP alone may be tried first); then the graph's guess runs."""
+    T_true = make(rot_z(np.radians(-10.0)), [0.8, 1.0, 0.0])
+    spy = _StageSpy()
+    res = Verifier(spy).verify(local_map(world, T_true), match_map,
+                               [(CHAIN, make(rot_z(np.radians(60.0)), [6.0, -5.0, 0.0])), ("graph", T_true)])
+    assert res.accepted and res.initial_guess == "graph"
+    assert spy.calls[-2:] == [True, True], spy.calls
+    assert res.extra["guesses"][CHAIN]["reason"] != "accepted"

@@ -78,7 +78,8 @@ class Registration:
         fail, slowly); the output then has converged False and no inliers.
     fine_first_fraction: `fine_ready` is true when at least this fraction of the source lies
         within the final gate of the target at the guess (0: never); the verifier then tries the
-        final stage alone first (the guess of a keyframe next to an accepted loop is that good).
+        final stage alone first, for a guess carried over from an accepted loop (see
+        `initial_guess.chain_guess`): that guess is centimetres off, the coarse stages add nothing.
     """
 
     def __init__(
@@ -93,7 +94,7 @@ class Registration:
         max_iterations: int = 30,
         num_threads: int = 2,
         coarse_min_inlier_fraction: float = 0.2,
-        fine_first_fraction: float = 0.0,
+        fine_first_fraction: float = 0.5,
     ):
         for kind in (registration_type, coarse_registration_type):
             if kind not in REGISTRATION_TYPES:

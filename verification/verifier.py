@@ -10,6 +10,7 @@ import numpy as np
 from loopclosure.types import LocalMap
 from slam.geometry import pose_error, transform_points
 from verification.acceptance import Acceptance
+from verification.initial_guess import CHAIN
 from verification.registration import PreparedCloud, Registration, RegistrationOutput
 from verification.types import VerificationResult
 
@@ -123,7 +124,7 @@ class Verifier:
             near = [self.registration.near_fraction(src, tgt, T) for _, T in guesses]
             guesses = [guesses[i] for i in np.argsort(near)[::-1][:keep_best]]
         if tgt.index is None:  # kept with the cached cloud: a match map is verified against several queries
-            tgt.index = self.acceptance.index_target(tgt_pts, tgt.normals)
+            tgt.index = self.acceptance.index_target(tgt_pts, tgt.normals, tree=tgt.tree)
         target = tgt.index
         src_pts, src_normals = src.points, src.normals
         best = None
@@ -135,8 +136,10 @@ class Verifier:
             return (out, m, *self._gate(out, T_guess, m))
 
         for name, T_guess in guesses:
-            # a guess that already overlaps well tries the final stage alone; the coarse stages only if that fails
-            fine_first = self.registration.fine_ready(src, tgt, T_guess)
+            # a guess carried over from an accepted loop that overlaps well tries the final stage
+            # alone; the coarse stages only if that fails. Not any guess: in a car park a graph
+            # guess a row of cars off overlaps as well, and GICP alone stays in that row.
+            fine_first = name == CHAIN and self.registration.fine_ready(src, tgt, T_guess)
             out, m, ok, reason = attempt(T_guess, coarse=not fine_first)
             if fine_first and not ok:
                 out, m, ok, reason = attempt(T_guess, coarse=True)
