@@ -75,7 +75,8 @@ def check_points(points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarra
     if points.ndim != 2 or points.shape[1] < 3:
         raise BadScanError(source, f"expected an (N,3+) point array, got shape {points.shape}")
     raw = points[:, :3]
-    keep = (np.abs(raw) < 1e5).all(axis=1)  # False for NaN and inf too; on the input's own dtype
+    # False for NaN and inf too; on the input's own dtype, per column (an (N,3) all(axis=1) is ~5x slower)
+    keep = (np.abs(raw[:, 0]) < 1e5) & (np.abs(raw[:, 1]) < 1e5) & (np.abs(raw[:, 2]) < 1e5)
     if not keep.any():
         raise BadScanError(source, "scan has no usable points (empty, or all NaN/inf/huge)")
     xyz = np.ascontiguousarray(raw, dtype=np.float64)
