@@ -111,16 +111,21 @@ class AccumulatedLocalMap(_Travel):
     def build(self, T_world_keyframe: np.ndarray, centre: float) -> LocalMap:
         """Merge the stored scans within half a window of travel `centre` into the keyframe frame."""
         T_kf_world = geometry.inv(T_world_keyframe)
-        chunks, labels = [], []
-        for s in self._scans:
-            if abs(s.travelled - centre) <= self.half_window:
-                chunks.append(geometry.transform_points(T_kf_world @ s.T_world_scan, s.points.astype(np.float64)))
-                labels.append(s.labels)
-        if not chunks:
+        window = [s for s in self._scans if abs(s.travelled - centre) <= self.half_window]
+        if not window:
             return LocalMap(np.zeros((0, 3), np.float32), None)
-        points = np.concatenate(chunks)
-        merged = None if any(l is None for l in labels) else np.concatenate(labels)
-        near = np.einsum("ij,ij->i", points, points) < self.max_range**2
+        # each scan moved straight into its rows of one float64 array (no per-scan copies)
+        points = np.empty((sum(len(s.points) for s in window), 3))
+        start = 0
+        for s in window:
+            T = T_kf_world @ s.T_world_scan
+            rows = points[start:start + len(s.points)]
+            np.matmul(s.points, T[:3, :3].T, out=rows)
+            rows += T[:3, 3]
+            start += len(s.points)
+        merged = None if any(s.labels is None for s in window) else np.concatenate([s.labels for s in window])
+        x, y, z = points[:, 0], points[:, 1], points[:, 2]
+        near = np.flatnonzero(x * x + y * y + z * z < self.max_range**2)
         points, merged, _ = geometry.voxel_downsample(points[near], self.voxel_size, None if merged is None else merged[near])
         return LocalMap(points.astype(np.float32), merged)
 
