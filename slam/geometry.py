@@ -95,6 +95,40 @@ def change_frame(poses: np.ndarray, T_a_b: np.ndarray) -> np.ndarray:
     return inv(T_a_b) @ poses @ T_a_b
 
 
+def se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(omega (3,), v (3,)) of a (4,4) rigid transform: T = exp([omega, v]) (Sophus's SE3 log)."""
+    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    th = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-9:
+        V = np.eye(3) + 0.5 * W
+    else:
+        V = np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * (W @ W)
+    return w, np.linalg.solve(V, T[:3, 3])
+
+
+def exp_points(points: np.ndarray, a: np.ndarray, omega: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Each (N,3) point moved by its own exp(a_i [omega, v]) ((N,) scales of one twist), as
+    Sophus's SE3::exp point by point, in closed form over columns (Rodrigues for the rotation,
+    V(a omega) a v for the translation)."""
+    th = float(np.linalg.norm(omega))
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    if th < 1e-6:  # first order: |a omega| < 1e-6 rad
+        wxp = (omega[1] * z - omega[2] * y, omega[2] * x - omega[0] * z, omega[0] * y - omega[1] * x)
+        cols = [points[:, j] + a * (v[j] + wxp[j]) for j in range(3)]
+    else:
+        k = omega / th
+        phi = a * th
+        c, s = np.cos(phi), np.sin(phi)
+        kdp = k[0] * x + k[1] * y + k[2] * z
+        kxp = (k[1] * z - k[2] * y, k[2] * x - k[0] * z, k[0] * y - k[1] * x)
+        u1 = np.cross(omega, v) / th**2  # V(a omega) a v = a v + (1 - cos phi) u1 + (phi - sin phi) u2
+        u2 = np.cross(omega, np.cross(omega, v)) / th**3
+        cols = [c * points[:, j] + s * kxp[j] + (1 - c) * (k[j] * kdp + u1[j]) + a * v[j] + (phi - s) * u2[j]
+                for j in range(3)]
+    return np.stack(cols, axis=1)
+
+
 def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, alphas: np.ndarray) -> np.ndarray:
     """(K,4,4) poses between T_a (alpha 0) and T_b (alpha 1): slerp on rotation, linear on translation."""
     from scipy.spatial.transform import Slerp

@@ -32,23 +32,24 @@ def _last_motion(scans: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray
 
 
 class Deskewer:
-    """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model."""
+    """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model.
 
-    def __init__(self, num_threads: int = 0):
-        from kiss_icp.preprocess import Preprocessor
-
-        # No range cropping: the full scan is deskewed, order preserved (labels stay aligned).
-        self._pre = Preprocessor(np.inf, 0.0, True, num_threads)
+    KISS-ICP's `Preprocessor` moves every point by exp((t - 1) log(delta)) (times normalised to
+    [0, 1]), one Sophus exponential per point, ~25 ms for a 120k-point sweep on one core; the
+    same map in closed form over numpy columns (`geometry.exp_points`) takes ~4 ms and agrees
+    with it to 1e-12 m (tests/test_odometry.py)."""
 
     def to_mid_sweep(self, points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) -> np.ndarray:
         """(N,3) points with sweep times (N,) in [0,1], moved as if all were taken at mid-sweep.
         delta: (4,4) sensor motion over one sweep (previous pose^-1 @ this pose). Times that do
-        not vary (all one value) say nothing about the sweep: the points are returned as given
-        (KISS-ICP would normalise them to NaN and abort)."""
+        not vary (all one value) say nothing about the sweep: the points are returned as given."""
         if len(timestamps) == 0 or not np.ptp(timestamps) > 0:
             return points
-        delta = geometry.orthonormalize(delta)  # Sophus rejects drifted rotations
-        at_end = self._pre.preprocess(points, timestamps, delta)  # KISS-ICP deskews to the sweep's end
+        t = np.asarray(timestamps, dtype=np.float64).ravel()
+        t = (t - t.min()) / np.ptp(t)
+        delta = geometry.orthonormalize(delta)
+        omega, v = geometry.se3_log(delta)
+        at_end = geometry.exp_points(np.asarray(points, dtype=np.float64), t - 1.0, omega, v)  # to the sweep's end
         half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
         return geometry.transform_points(half, at_end)
 
@@ -72,7 +73,7 @@ class KissOdometry:
         config.registration.convergence_criterion = odometry.convergence_criterion
         config.registration.max_num_threads = odometry.max_num_threads
         self._kiss = KissICP(config)
-        self._deskewer = Deskewer(odometry.max_num_threads)
+        self._deskewer = Deskewer()
         self._deskew = data.deskew
 
     def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
@@ -137,7 +138,7 @@ class VgicpOdometry:
         self._threads = max(1, odometry.max_num_threads)
         self._iterations = odometry.vgicp_max_iterations
         self._num_neighbors = odometry.num_neighbors
-        self._deskewer = Deskewer(self._threads)  # one core: the back-end has the other
+        self._deskewer = Deskewer()
         self._deskew = data.deskew
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)

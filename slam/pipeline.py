@@ -179,7 +179,7 @@ class SlamPipeline:
         if times is None or not self.config.data.deskew or len(times) != len(points):
             return points
         if self._deskewer is None:
-            self._deskewer = Deskewer(self.config.odometry.max_num_threads)
+            self._deskewer = Deskewer()
         with self.timer("deskew"):
             return self._deskewer.to_mid_sweep(points, times, delta)
 

@@ -39,3 +39,23 @@ def test_deskew_leaves_a_sweep_with_constant_times_alone():
     points = np.random.default_rng(0).uniform(-10, 10, (50, 3))
     moved = Deskewer().to_mid_sweep(points, np.zeros(50), np.eye(4))  # KISS-ICP would abort on NaN times
     np.testing.assert_array_equal(moved, points)
+
+
+@pytest.mark.parametrize("yaw, t", [(0.06, [1.2, 0.05, 0.02]), (-0.3, [0.4, -0.2, 0.1]), (1e-8, [0.9, 0.0, 0.0]),
+                                    (0.0, [0.0, 0.0, 0.0])])
+def test_deskew_is_kiss_icps(yaw, t):
+    """The closed-form deskew moves every point as KISS-ICP's Preprocessor does (one Sophus
+    exp per point, to the sweep's end), then by half the motion to mid-sweep."""
+    from kiss_icp.preprocess import Preprocessor
+    from scipy.spatial.transform import Rotation
+
+    from slam.odometry import Deskewer
+
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-60, 60, (5000, 3))
+    times = rng.uniform(0.1, 0.9, 5000)  # not spanning [0, 1]: both normalise
+    delta = geometry.make(Rotation.from_euler("zyx", [yaw, 0.01, -0.008]).as_matrix(), t)
+    delta = geometry.orthonormalize(delta)
+    at_end = Preprocessor(np.inf, 0.0, True, 1).preprocess(points, times, delta)
+    want = geometry.transform_points(geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0], at_end)
+    np.testing.assert_allclose(Deskewer().to_mid_sweep(points, times, delta), want, atol=1e-9)
