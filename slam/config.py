@@ -152,6 +152,9 @@ class LoopClosureConfig(Section):
     chain_keyframes: int = Field(3, ge=0, description="a query at most this many keyframes after an accepted loop in "
                                  "the graph, against a match at most this many from that loop's, starts ICP from the "
                                  "loop's pose carried over with the odometry (verification.fine_first_fraction); 0: off")
+    chain_agree_m: float = Field(0.5, ge=0, description="... the graph's own guess instead when it is this near "
+                                 "the carried-over pose (m) ...")
+    chain_agree_deg: float = Field(2.0, ge=0, description="... and this near (deg)")
 
 
 class VerificationConfig(Section):

@@ -10,6 +10,7 @@ from loopclosure.descriptors import get_descriptor
 from loopclosure.index import DescriptorIndex
 from loopclosure.types import LoopCandidate
 from slam.config import LoopClosureConfig, VerificationConfig
+from slam.geometry import pose_error
 from slam.keyframes import Keyframe
 from slam.timing import StageTimer
 from verification.initial_guess import chain_guess, graph_guess, initial_guesses
@@ -143,6 +144,13 @@ class LoopCloser:
         known = same_frame is None or same_frame(match.id)
         T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id)) if known else None
         chained = self._chained(kf, match, graph_pose) if known else None
+        if chained is not None and T_guess is not None:
+            dt, dr = pose_error(chained, T_guess)
+            if dt <= self.config.chain_agree_m and dr <= self.config.chain_agree_deg:
+                # the graph already agrees with the loop: start from it, it weighs every loop and
+                # the odometry, where one loop's error along a weak direction (a corridor) would
+                # carry over into the next loops unchanged
+                chained = T_guess
         result = None
         if self.stored is not None and match.id >= self.first_id:
             result = self.stored.result(kf.scan, match.scan)

@@ -48,3 +48,35 @@ def test_chaining_off(closer):
     lc.last_loop.handle = 0
     lc.config = lc.config.model_copy(update={"chain_keyframes": 0})
     assert lc._chained(lc.keyframes[61], lc.keyframes[6], pose) is None
+
+
+class _Recorder:
+    """Stands in for the Verifier: keeps the guesses it is given."""
+
+    def __init__(self):
+        self.guesses = None
+
+    def verify(self, query_map, match_map, guesses, keys=None):
+        self.guesses = guesses
+        return VerificationResult(False, np.eye(4), np.zeros((6, 6)), 0.0, np.inf, 0.0, "recorded")
+
+
+@pytest.mark.parametrize("graph_off_m, starts_at_graph", [(0.02, True), (1.5, False)])
+def test_the_chain_starts_from_the_graph_where_they_agree(closer, graph_off_m, starts_at_graph):
+    from loopclosure.types import LoopCandidate
+    from verification.initial_guess import CHAIN, graph_guess
+
+    lc, pose = closer
+    lc.last_loop.handle = 0
+    kf, match = lc.keyframes[61], lc.keyframes[6]
+    # a graph that holds the loop (q 60 where the loop puts it), up to graph_off_m; the query side keeps its odometry
+    poses = {k: pose(k) for k in range(70)}
+    poses[60] = pose(5) @ lc.last_loop.result.T_match_query @ make(np.eye(3), [graph_off_m, 0.0, 0.0])
+    poses[61] = poses[60] @ np.linalg.inv(pose(60)) @ pose(61)
+    lc.verifier = rec = _Recorder()
+    lc._verify(kf, LoopCandidate(query=61, match=6, distance=0.1, yaw=None), poses.__getitem__, None)
+    name, T = rec.guesses[0]
+    assert name == CHAIN
+    want = graph_guess(poses[61], poses[6]) if starts_at_graph else lc._chained(kf, match, poses.__getitem__)
+    np.testing.assert_allclose(T, want, atol=1e-12)
+    assert ("graph" in [n for n, _ in rec.guesses]) != starts_at_graph

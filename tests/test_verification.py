@@ -174,6 +174,8 @@ def test_chain_guess_carries_an_accepted_loop_over_the_drift():
     assert pose_error(want, graph_guess(graph["q"], graph["m"]))[0] > 1.0
     names = [n for n, _ in initial_guesses(graph_guess(graph["q"], graph["m"]), yaw=0.3, chained=T)]
     assert names[0] == CHAIN and "graph" in names
+    G = graph_guess(graph["q"], graph["m"])  # the graph agrees with the chain: it is the start, not tried twice
+    assert [n for n, _ in initial_guesses(G, yaw=0.3, chained=G)] == [CHAIN, "graph+yaw", "descriptor"]
 
 
 class _StageSpy(Registration):

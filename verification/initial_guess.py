@@ -37,7 +37,8 @@ def initial_guesses(
 
     T_graph: T_match_query from the graph, inv(T_world_match) @ T_world_query (see `graph_guess`).
     yaw: heading of the query sensor in the match sensor frame from the descriptor, radians.
-    chained: T_match_query from `chain_guess`, tried first as "chain" when given.
+    chained: T_match_query from `chain_guess` (or T_graph itself where the two agree), tried
+        first as "chain" when given.
     Returns up to three guesses (four with "chain"):
       "graph": T_graph (good while drift is small);
       "graph+yaw": the graph translation with the descriptor yaw (drifted heading, close position);
@@ -51,7 +52,8 @@ def initial_guesses(
     graph = None
     if use_graph and T_graph is not None:
         graph = np.asarray(T_graph, dtype=float)
-        guesses.append(("graph", graph))
+        if chained is None or not np.array_equal(chained, graph):  # else "chain" starts there already
+            guesses.append(("graph", graph))
     if use_descriptor and yaw is not None and np.isfinite(yaw):
         same_yaw = same_place = False
         if graph is not None:
