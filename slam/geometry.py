@@ -107,10 +107,11 @@ def se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w, np.linalg.solve(V, T[:3, 3])
 
 
-def exp_points(points: np.ndarray, a: np.ndarray, omega: np.ndarray, v: np.ndarray) -> np.ndarray:
+def exp_points(points: np.ndarray, a: np.ndarray, omega: np.ndarray, v: np.ndarray,
+               then: np.ndarray | None = None) -> np.ndarray:
     """Each (N,3) point moved by its own exp(a_i [omega, v]) ((N,) scales of one twist), as
     Sophus's SE3::exp point by point, in closed form over columns (Rodrigues for the rotation,
-    V(a omega) a v for the translation)."""
+    V(a omega) a v for the translation); then by the (4,4) `then` when given, in the same pass."""
     th = float(np.linalg.norm(omega))
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     if th < 1e-6:  # first order: |a omega| < 1e-6 rad
@@ -126,7 +127,11 @@ def exp_points(points: np.ndarray, a: np.ndarray, omega: np.ndarray, v: np.ndarr
         u2 = np.cross(omega, np.cross(omega, v)) / th**3
         cols = [c * points[:, j] + s * kxp[j] + (1 - c) * (k[j] * kdp + u1[j]) + a * v[j] + (phi - s) * u2[j]
                 for j in range(3)]
-    return np.stack(cols, axis=1)
+    out = np.empty((len(points), 3))
+    R, t = (np.eye(3), np.zeros(3)) if then is None else (then[:3, :3], then[:3, 3])
+    for i in range(3):  # column-wise: (N,3) @ (3,3) takes the slow non-BLAS path in numpy
+        out[:, i] = R[i, 0] * cols[0] + R[i, 1] * cols[1] + R[i, 2] * cols[2] + t[i]
+    return out
 
 
 def interpolate_poses(T_a: np.ndarray, T_b: np.ndarray, alphas: np.ndarray) -> np.ndarray:

@@ -49,9 +49,9 @@ class Deskewer:
         t = (t - t.min()) / np.ptp(t)
         delta = geometry.orthonormalize(delta)
         omega, v = geometry.se3_log(delta)
-        at_end = geometry.exp_points(np.asarray(points, dtype=np.float64), t - 1.0, omega, v)  # to the sweep's end
         half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
-        return geometry.transform_points(half, at_end)
+        # to the sweep's end as KISS-ICP, then half the motion back to mid-sweep
+        return geometry.exp_points(np.asarray(points, dtype=np.float64), t - 1.0, omega, v, then=half)
 
 
 class KissOdometry:
