@@ -108,6 +108,9 @@ class LoopCloser:
         for cand in candidates:
             if cand.distance > self.max_distance or len(records) >= self.config.max_verifications:
                 break
+            if (self.config.max_accepted is not None
+                    and sum(r.result.accepted for r in records) >= self.config.max_accepted):
+                break
             if not self._plausible(kf, self.keyframes[cand.match], graph_pose, same_frame):
                 self.implausible += 1
                 continue

@@ -80,3 +80,31 @@ def test_the_chain_starts_from_the_graph_where_they_agree(closer, graph_off_m, s
     want = graph_guess(poses[61], poses[6]) if starts_at_graph else lc._chained(kf, match, poses.__getitem__)
     np.testing.assert_allclose(T, want, atol=1e-12)
     assert ("graph" in [n for n, _ in rec.guesses]) != starts_at_graph
+
+
+class _Accepting(_Recorder):
+    """A verifier that accepts every candidate, counting the calls."""
+
+    calls = 0
+
+    def verify(self, query_map, match_map, guesses, keys=None):
+        self.calls += 1
+        return VerificationResult(True, guesses[0][1], np.eye(6), 0.9, 0.1, 0.9, "accepted")
+
+
+@pytest.mark.parametrize("max_accepted, calls", [(None, 2), (1, 1), (2, 2)])
+def test_max_accepted_stops_verifying_a_query(closer, monkeypatch, max_accepted, calls):
+    from loopclosure.types import LoopCandidate
+
+    lc, pose = closer
+    lc.config = lc.config.model_copy(update={"max_verifications": 2, "max_accepted": max_accepted})
+    cands = [LoopCandidate(query=69, match=m, distance=0.1, yaw=None) for m in (10, 11, 12)]
+    monkeypatch.setattr(lc.descriptor, "describe", lambda local_map: None)
+    monkeypatch.setattr(lc.index, "query", lambda *a: cands)
+    monkeypatch.setattr(lc.index, "add", lambda *a, **k: None)
+    monkeypatch.setattr(lc, "_record_query", lambda *a: None)
+    monkeypatch.setattr(lc, "_plausible", lambda *a: True)
+    lc.verifier = verifier = _Accepting()
+    kf = lc.keyframes.pop()  # process appends it again
+    records = lc.process(kf, pose)
+    assert verifier.calls == calls and len(records) == calls and all(r.result.accepted for r in records)
