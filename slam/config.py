@@ -141,9 +141,9 @@ class LoopClosureConfig(Section):
     pse_match: PseMatchConfig = PseMatchConfig()
     num_candidates: int = Field(10, ge=1, description="nearest keys re-ranked by the full distance")
     max_verifications: int = Field(2, ge=1, description="best candidates per query sent to ICP")
-    max_accepted: int | None = Field(1, ge=1, description="... stopping after this many are accepted (None: all "
-                                     "of them). 1 halves the ICP work of a revisit; on five worlds the ATE after moved "
-                                     "by -0.003..+0.005 m against None")
+    max_accepted: int | None = Field(None, ge=1, description="... stopping after this many are accepted (None: all "
+                                     "of them). 1 halves the ICP calls of a revisit, but not the time (the second "
+                                     "candidate starts chained, GICP alone): full demo 14.37 against 14.35 scans/s")
     max_descriptor_distance: float | None = Field(
         None, gt=0, description="candidates farther are not verified; default: the descriptor's own "
                                 "(scan-context 0.5, pse-match 0.8)")
