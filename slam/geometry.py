@@ -129,7 +129,7 @@ def exp_points(points: np.ndarray, a: np.ndarray, omega: np.ndarray, v: np.ndarr
                 for j in range(3)]
     out = np.empty((len(points), 3))
     R, t = (np.eye(3), np.zeros(3)) if then is None else (then[:3, :3], then[:3, 3])
-    for i in range(3):  # column-wise: (N,3) @ (3,3) takes the slow non-BLAS path in numpy
+    for i in range(3):  # column-wise: no (N,3) @ (3,3) matmul, no second (N,3) temporary
         out[:, i] = R[i, 0] * cols[0] + R[i, 1] * cols[1] + R[i, 2] * cols[2] + t[i]
     return out
 

@@ -35,9 +35,9 @@ class Deskewer:
     """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model.
 
     KISS-ICP's `Preprocessor` moves every point by exp((t - 1) log(delta)) (times normalised to
-    [0, 1]), one Sophus exponential per point, ~25 ms for a 120k-point sweep on one core; the
-    same map in closed form over numpy columns (`geometry.exp_points`) takes ~4 ms and agrees
-    with it to 1e-12 m (tests/test_odometry.py)."""
+    [0, 1]), one Sophus exponential per point; the same map in closed form over numpy columns
+    (`geometry.exp_points`) is ~4x faster (12 ms for a 120k-point sweep on one core) and agrees
+    with it to 1e-9 m (tests/test_odometry.py::test_deskew_is_kiss_icps)."""
 
     def to_mid_sweep(self, points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) -> np.ndarray:
         """(N,3) points with sweep times (N,) in [0,1], moved as if all were taken at mid-sweep.
