@@ -31,27 +31,25 @@ def _last_motion(scans: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray
     return last, (geometry.inv(scans[-2][1]) @ last if len(scans) > 1 else np.eye(4))
 
 
-class Deskewer:
-    """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model.
+def to_mid_sweep(points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Motion compensation of a sweep to its middle with KISS-ICP's constant-velocity model:
+    (N,3) points with sweep times (N,) in [0,1], moved as if all were taken at mid-sweep.
+    delta: (4,4) sensor motion over one sweep (previous pose^-1 @ this pose). Times that do
+    not vary (all one value) say nothing about the sweep: the points are returned as given.
 
     KISS-ICP's `Preprocessor` moves every point by exp((t - 1) log(delta)) (times normalised to
     [0, 1]), one Sophus exponential per point; the same map in closed form over numpy columns
     (`geometry.exp_points`) is ~4x faster (12 ms for a 120k-point sweep on one core) and agrees
     with it to 1e-9 m (tests/test_odometry.py::test_deskew_is_kiss_icps)."""
-
-    def to_mid_sweep(self, points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """(N,3) points with sweep times (N,) in [0,1], moved as if all were taken at mid-sweep.
-        delta: (4,4) sensor motion over one sweep (previous pose^-1 @ this pose). Times that do
-        not vary (all one value) say nothing about the sweep: the points are returned as given."""
-        if len(timestamps) == 0 or not np.ptp(timestamps) > 0:
-            return points
-        t = np.asarray(timestamps, dtype=np.float64).ravel()
-        t = (t - t.min()) / np.ptp(t)
-        delta = geometry.orthonormalize(delta)
-        omega, v = geometry.se3_log(delta)
-        half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
-        # to the sweep's end as KISS-ICP, then half the motion back to mid-sweep
-        return geometry.exp_points(np.asarray(points, dtype=np.float64), t - 1.0, omega, v, then=half)
+    if len(timestamps) == 0 or not np.ptp(timestamps) > 0:
+        return points
+    t = np.asarray(timestamps, dtype=np.float64).ravel()
+    t = (t - t.min()) / np.ptp(t)
+    delta = geometry.orthonormalize(delta)
+    omega, v = geometry.se3_log(delta)
+    half = geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0]
+    # to the sweep's end as KISS-ICP, then half the motion back to mid-sweep
+    return geometry.exp_points(np.asarray(points, dtype=np.float64), t - 1.0, omega, v, then=half)
 
 
 class KissOdometry:
@@ -73,7 +71,6 @@ class KissOdometry:
         config.registration.convergence_criterion = odometry.convergence_criterion
         config.registration.max_num_threads = odometry.max_num_threads
         self._kiss = KissICP(config)
-        self._deskewer = Deskewer()
         self._deskew = data.deskew
 
     def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
@@ -84,7 +81,7 @@ class KissOdometry:
         sensor, as KITTI's ground truth is.
         """
         if timestamps is not None and self._deskew and len(timestamps) == len(points):
-            points = self._deskewer.to_mid_sweep(points, timestamps, self._kiss.last_delta)
+            points = to_mid_sweep(points, timestamps, self._kiss.last_delta)
         # An empty array tells KISS-ICP "no per-point times": the scan is already deskewed.
         self._kiss.register_frame(points, np.array([]))
         sigma = float(self._kiss.adaptive_threshold.get_threshold())
@@ -109,7 +106,7 @@ class VgicpOdometry:
     """KISS-ICP's odometry loop with small_gicp's VGICP in place of its point-to-point ICP.
 
     The steps are those of `KissICP.register_frame`: range crop, constant-velocity prediction
-    (and deskew, through `Deskewer`), KISS-ICP's adaptive threshold (the `sigma` the local map
+    (and deskew, `to_mid_sweep`), KISS-ICP's adaptive threshold (the `sigma` the local map
     is given), and a local map updated with each registered scan. What differs is the
     registration: VGICP (small_gicp) against a Gaussian voxel map looks up one voxel per source
     point and its Gauss-Newton steps converge in a few iterations, where KISS-ICP's
@@ -138,7 +135,6 @@ class VgicpOdometry:
         self._threads = max(1, odometry.max_num_threads)
         self._iterations = odometry.vgicp_max_iterations
         self._num_neighbors = odometry.num_neighbors
-        self._deskewer = Deskewer()
         self._deskew = data.deskew
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
@@ -158,7 +154,7 @@ class VgicpOdometry:
         import small_gicp
 
         if timestamps is not None and self._deskew and len(timestamps) == len(points):
-            points = self._deskewer.to_mid_sweep(points, timestamps, self.last_delta)
+            points = to_mid_sweep(points, timestamps, self.last_delta)
         source = self._source(points)
         guess = self.last_pose @ self.last_delta
         if self._map.size() == 0 or source.size() == 0:  # the first scan, or nothing in range

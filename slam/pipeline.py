@@ -13,7 +13,7 @@ from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
 from slam.local_map import get_local_map
 from slam.loop_closer import LoopCloser, LoopRecord
-from slam.odometry import Deskewer, azimuth_timestamps
+from slam.odometry import azimuth_timestamps, to_mid_sweep
 from slam.odometry_worker import get_odometry_worker
 from slam.pose_graph import PoseGraph, odometry_information
 from slam.session import Session
@@ -66,7 +66,6 @@ class SlamPipeline:
         self.background_odometry = background_odometry
         self.timer = StageTimer()
         self._worker = None  # the odometry (inline or in a worker process), made on the first scan
-        self._deskewer: Deskewer | None = None  # for external odometry, made when first needed
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.local_map = get_local_map(config.local_map)
         self.session = session
@@ -178,10 +177,8 @@ class SlamPipeline:
         times and `data.deskew` is on (else as given)."""
         if times is None or not self.config.data.deskew or len(times) != len(points):
             return points
-        if self._deskewer is None:
-            self._deskewer = Deskewer()
         with self.timer("deskew"):
-            return self._deskewer.to_mid_sweep(points, times, delta)
+            return to_mid_sweep(points, times, delta)
 
     def continue_odometry(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
         """Go on with KISS-ICP after scans fed with `process_pose` (a resumed run): scans are the

@@ -34,10 +34,10 @@ def test_odometry_on_real_kitti00(real_kitti00, kind):
 
 
 def test_deskew_leaves_a_sweep_with_constant_times_alone():
-    from slam.odometry import Deskewer
+    from slam.odometry import to_mid_sweep
 
     points = np.random.default_rng(0).uniform(-10, 10, (50, 3))
-    moved = Deskewer().to_mid_sweep(points, np.zeros(50), np.eye(4))  # KISS-ICP would abort on NaN times
+    moved = to_mid_sweep(points, np.zeros(50), np.eye(4))  # KISS-ICP would abort on NaN times
     np.testing.assert_array_equal(moved, points)
 
 
@@ -49,7 +49,7 @@ def test_deskew_is_kiss_icps(yaw, t):
     from kiss_icp.preprocess import Preprocessor
     from scipy.spatial.transform import Rotation
 
-    from slam.odometry import Deskewer
+    from slam.odometry import to_mid_sweep
 
     rng = np.random.default_rng(1)
     points = rng.uniform(-60, 60, (5000, 3))
@@ -58,4 +58,4 @@ def test_deskew_is_kiss_icps(yaw, t):
     delta = geometry.orthonormalize(delta)
     at_end = Preprocessor(np.inf, 0.0, True, 1).preprocess(points, times, delta)
     want = geometry.transform_points(geometry.interpolate_poses(np.eye(4), delta, np.array([0.5]))[0], at_end)
-    np.testing.assert_allclose(Deskewer().to_mid_sweep(points, times, delta), want, atol=1e-9)
+    np.testing.assert_allclose(to_mid_sweep(points, times, delta), want, atol=1e-9)
