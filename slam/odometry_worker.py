@@ -28,6 +28,7 @@ import numpy as np
 from slam.config import DataConfig, OdometryConfig
 from slam.errors import SlamError
 from slam.odometry import OdometryResult, make_odometry
+from slam.scan_transport import AttachedSlots, SharedSlots
 
 logger = logging.getLogger(__name__)
 
@@ -76,22 +77,37 @@ class InlineOdometry:
 
 
 def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> None:
-    """The worker's loop: ("scan", points, times) -> ("ok", T, points, sigma, kept, seconds);
-    ("prime", scans) -> nothing; None -> exit. An exception is sent back as ("error", text)."""
+    """The worker's loop: ("scan", points, times) or ("shared", slot message: see
+    `scan_transport`) -> ("ok", T, points, sigma, kept, seconds); ("prime", scans) -> nothing;
+    None -> exit. An exception is sent back as ("error", text)."""
+    slots = AttachedSlots()
     try:
         model = make_odometry(DataConfig(**data), OdometryConfig(**odometry))
         reduction = None if reduction is None else tuple(reduction)
         while (msg := conn.recv()) is not None:
             if msg[0] == "prime":
                 model.prime(msg[1])
-                continue
-            start = time.perf_counter()
-            out = _register(model, msg[1], msg[2], reduction)
-            conn.send(("ok", out.T_world_scan, out.points, out.sigma, out.kept, time.perf_counter() - start))
+            else:
+                conn.send(_answer(model, msg, slots, reduction))
     except EOFError:  # the parent went away
         return
     except BaseException:  # noqa: BLE001 - everything goes back to the parent, which raises it
         conn.send(("error", traceback.format_exc()))
+    finally:
+        slots.close()
+
+
+def _answer(model, msg: tuple, slots: AttachedSlots, reduction: tuple[float, float] | None) -> tuple:
+    """Register one scan message. Views of a shared slot live only in this call: the slot may be
+    refilled (or unmapped) once the answer is sent."""
+    if msg[0] == "shared":
+        points, *times = slots.arrays(msg[1])
+        times = times[0] if times else None
+    else:
+        _, points, times = msg
+    start = time.perf_counter()
+    out = _register(model, points, times, reduction)
+    return "ok", out.T_world_scan, out.points, out.sigma, out.kept, time.perf_counter() - start
 
 
 class BackgroundOdometry:
@@ -110,6 +126,7 @@ class BackgroundOdometry:
             theirs.close()
         # one thread sends scans, one takes replies as soon as they come: the worker never waits
         # for the back-end to read (a reply of a few MB does not fit in the pipe)
+        self._slots = SharedSlots()  # the scans in flight, read by the worker in place
         self._outbox: queue.Queue = queue.Queue()
         self._inbox: queue.Queue = queue.Queue()
         for loop, name in ((self._send_loop, "send"), (self._receive_loop, "receive")):
@@ -138,7 +155,10 @@ class BackgroundOdometry:
                 return
 
     def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
-        self._outbox.put(("scan", points, timestamps))
+        """Copy the scan into a shared-memory slot for the worker (through the pipe, pickled,
+        when shared memory has no room: see `scan_transport`)."""
+        shared = self._slots.put([points] if timestamps is None else [points, timestamps])
+        self._outbox.put(("scan", points, timestamps) if shared is None else ("shared", shared))
         self.in_flight += 1
 
     def result(self) -> tuple[OdometryResult, float]:
@@ -157,6 +177,7 @@ class BackgroundOdometry:
             self.close()
             raise SlamError(f"the odometry worker failed:\n{msg[1]}")
         self.in_flight -= 1
+        self._slots.release_oldest()
         _, T, points, sigma, kept, seconds = msg
         return OdometryResult(T, points, sigma, kept), seconds
 
@@ -179,6 +200,7 @@ class BackgroundOdometry:
                 self._process.kill()
                 self._process.wait()
         self._conn.close()
+        self._slots.close()
 
 
 def get_odometry_worker(data: DataConfig, odometry: OdometryConfig, background: bool,
