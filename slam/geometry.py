@@ -156,24 +156,44 @@ def blend(T_a: np.ndarray, T_b: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return out
 
 
-def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | None) -> tuple:
+def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | None,
+                     rows: np.ndarray | None = None) -> tuple:
     """Keep the first point of every occupied voxel of edge `voxel` (m).
 
     Returns (points_kept, *extras_kept, kept_indices); `extras` are per-point arrays (or None)
-    filtered the same way.
+    filtered the same way. rows: only these rows of `points` (indices in order, or a mask) take part, as
+    if `points[rows]` were given, but the kept indices are rows of `points` (a crop then costs
+    no (N,3) copy). The kept points come in voxel order (x, then y, then z).
     """
+    if rows is None:
+        rows = slice(None)
+    elif (rows := np.asarray(rows)).dtype == bool:
+        rows = np.flatnonzero(rows)
+    if not isinstance(rows, slice) and len(rows) == 0:
+        return (points[:0], *(None if e is None else e[:0] for e in extras), np.zeros(0, dtype=np.int64))
     if len(points) == 0:
         return (points, *extras, np.zeros(0, dtype=np.int64))
-    keys = np.floor(points / voxel).astype(np.int64)
-    # per-column reductions: numpy's axis-0 min/max over (N,3) rows is ~8x slower
-    x, y, z = (keys[:, i] - keys[:, i].min() for i in range(3))
-    flat = (x * (int(y.max()) + 1) + y) * (int(z.max()) + 1) + z
-    # np.unique(flat, return_index=True), 1.2-4x faster: an unstable sort, then the smallest
-    # index of each run of equal keys (the same points, in the same voxel order)
-    if flat.size and int(flat.max()) < 2**31:  # int32 keys sort ~1.5x faster (a local map's span fits)
-        flat = flat.astype(np.int32)
-    order = np.argsort(flat)
-    ordered = flat[order]
-    starts = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))
-    idx = np.minimum.reduceat(order, starts)
+    # voxel keys column by column, from the lowest occupied voxel: the (N,3) floor and the
+    # axis-0 reductions numpy would do over rows are several times slower
+    keys, spans = [], []
+    for i in range(3):
+        k = np.floor(points[rows, i] / voxel)
+        k -= k.min()
+        keys.append(k)
+        spans.append(int(k.max()) + 1)
+    volume = spans[0] * spans[1] * spans[2]
+    if volume >= 2**63:  # no flat key fits: rows of keys (never for a map or a scan)
+        idx = np.unique(np.stack(keys, axis=1), axis=0, return_index=True)[1]
+    else:
+        # int32 keys sort ~1.5x faster (a local map's or a scan's span fits)
+        x, y, z = (k.astype(np.int32 if volume < 2**31 else np.int64) for k in keys)
+        flat = (x * spans[1] + y) * spans[2] + z
+        # np.unique(flat, return_index=True), 1.2-4x faster: an unstable sort, then the smallest
+        # index of each run of equal keys (the same points, in the same voxel order)
+        order = np.argsort(flat)
+        ordered = flat[order]
+        starts = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))
+        idx = np.minimum.reduceat(order, starts)
+    if not isinstance(rows, slice):
+        idx = rows[idx]
     return (points[idx], *(None if e is None else e[idx] for e in extras), idx)

@@ -34,9 +34,11 @@ class LocalMapBuilder(Protocol):
     travelled: float
 
     def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
-                 sigma: float = 0.0) -> None:
+                 sigma: float = 0.0, reduced: bool = False) -> None:
         """One scan: (N,3) points in its sensor frame at its odometry pose, optional (N,) labels,
-        sigma: the odometry's uncertainty for the step (m; KISS-ICP's adaptive threshold)."""
+        sigma: the odometry's uncertainty for the step (m; KISS-ICP's adaptive threshold).
+        reduced: the points already are the subset `scan_reduction` names (an odometry worker
+        sent only that)."""
 
     def ready(self, centre: float) -> bool:
         """Whether a keyframe at travel `centre` (m) can be built now."""
@@ -75,7 +77,7 @@ def scan_subset(points: np.ndarray, max_range: float, voxel_size: float) -> np.n
     within `max_range` (m), the first of each voxel of edge `voxel_size` (m). Applied again to
     the subset it keeps every point, in the same order."""
     near = np.flatnonzero(np.einsum("ij,ij->i", points, points) < max_range**2)
-    return near[geometry.voxel_downsample(points[near], voxel_size)[-1]]
+    return geometry.voxel_downsample(points, voxel_size, rows=near)[-1]
 
 
 class AccumulatedLocalMap(_Travel):
@@ -92,12 +94,14 @@ class AccumulatedLocalMap(_Travel):
         self._scans: deque[_Stored] = deque(maxlen=max_scans)
 
     def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
-                 sigma: float = 0.0) -> None:
-        """Store one scan ((N,3) in its sensor frame, optional (N,) labels) at its odometry pose."""
+                 sigma: float = 0.0, reduced: bool = False) -> None:
+        """Store one scan ((N,3) in its sensor frame, optional (N,) labels) at its odometry pose;
+        `reduced`: it already is its `scan_subset` (which would keep every point)."""
         self.advance(T_world_scan)
-        keep = scan_subset(points, self.max_range, self.voxel_size)
-        self._scans.append(_Stored(T_world_scan.copy(), points[keep].astype(np.float32),
-                                   None if labels is None else labels[keep], self.travelled))
+        if not reduced:
+            keep = scan_subset(points, self.max_range, self.voxel_size)
+            points, labels = points[keep], None if labels is None else labels[keep]
+        self._scans.append(_Stored(T_world_scan.copy(), points.astype(np.float32), labels, self.travelled))
 
     @property
     def scan_reduction(self) -> tuple[float, float]:
@@ -126,7 +130,7 @@ class AccumulatedLocalMap(_Travel):
         merged = None if any(s.labels is None for s in window) else np.concatenate([s.labels for s in window])
         x, y, z = points[:, 0], points[:, 1], points[:, 2]
         near = np.flatnonzero(x * x + y * y + z * z < self.max_range**2)
-        points, merged, _ = geometry.voxel_downsample(points[near], self.voxel_size, None if merged is None else merged[near])
+        points, merged, _ = geometry.voxel_downsample(points, self.voxel_size, merged, rows=near)
         return LocalMap(points.astype(np.float32), merged)
 
 
@@ -145,7 +149,7 @@ class DomLocalMap(_Travel):
         self._travel: deque[tuple[float, int]] = deque(maxlen=max(config.max_scans, 1) * 4)
 
     def add_scan(self, T_world_scan: np.ndarray, points: np.ndarray, labels: np.ndarray | None,
-                 sigma: float = 0.0) -> None:
+                 sigma: float = 0.0, reduced: bool = False) -> None:
         self.advance(T_world_scan)
         self.map.update(T_world_scan, points, None if labels is None else attributes_from_labels(labels), sigma)
         self._travel.append((self.travelled, self.map.scans))

@@ -133,7 +133,7 @@ class SlamPipeline:
             odom, seconds = self.odometry.result()
         self.timer.add("odometry", seconds)
         labels = frame.labels if odom.kept is None or frame.labels is None else frame.labels[odom.kept]
-        return self._add(index, stamp, odom.T_world_scan, odom.points, labels, odom.sigma)
+        return self._add(index, stamp, odom.T_world_scan, odom.points, labels, odom.sigma, reduced=odom.kept is not None)
 
     def process_pose(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray,
                      covariance: np.ndarray | None = None, jump: bool = False) -> ScanResult:
@@ -186,10 +186,11 @@ class SlamPipeline:
         self.odometry.prime(scans)
 
     def _add(self, index: int, stamp: float, T_odom: np.ndarray, points: np.ndarray,
-             labels: np.ndarray | None, sigma: float) -> ScanResult:
+             labels: np.ndarray | None, sigma: float, reduced: bool = False) -> ScanResult:
+        """reduced: `points` already are the local map's subset of the scan (the odometry made it)."""
         self.last_sigma = sigma
         with self.timer("local_map"):
-            self.local_map.add_scan(T_odom, points, labels, sigma)
+            self.local_map.add_scan(T_odom, points, labels, sigma, reduced=reduced)
         result = ScanResult(index, T_odom)
         if self.selector.is_keyframe(T_odom):
             self.selector.accept(T_odom)

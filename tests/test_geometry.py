@@ -36,7 +36,7 @@ def test_voxel_downsample_keeps_one_point_per_voxel_with_its_label():
     assert np.array_equal(pts[idx], kept) and np.array_equal(labels[idx], kept_labels)
 
 
-@pytest.mark.parametrize("span", [50.0, 5e5])  # int32 keys, and a span too wide for them
+@pytest.mark.parametrize("span", [50.0, 5e5, 5e7])  # int32 keys, int64, and a span too wide for one key
 def test_voxel_downsample_keeps_the_first_point_of_each_voxel(span):
     rng = np.random.default_rng(1)
     pts = rng.uniform(-span, span, (20000, 3))
@@ -46,3 +46,15 @@ def test_voxel_downsample_keeps_the_first_point_of_each_voxel(span):
     keys = np.floor(pts / voxel).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)  # the reference: first index per voxel
     assert np.array_equal(np.sort(idx), np.sort(first))
+
+
+def test_voxel_downsample_of_some_rows_is_that_of_their_copy():
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-20, 20, (5000, 3))
+    labels = rng.integers(0, 9, 5000)
+    rows = np.flatnonzero(np.linalg.norm(pts, axis=1) < 15.0)
+    kept, kept_labels, idx = g.voxel_downsample(pts, 0.7, labels, rows=rows)
+    ref_kept, ref_labels, ref_idx = g.voxel_downsample(pts[rows], 0.7, labels[rows])
+    assert np.array_equal(idx, rows[ref_idx])  # rows of the full array, in the same (voxel) order
+    assert np.array_equal(kept, ref_kept) and np.array_equal(kept_labels, ref_labels)
+    assert len(idx) < len(rows) and len(g.voxel_downsample(pts, 0.7, rows=rows[:0])[-1]) == 0

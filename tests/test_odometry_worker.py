@@ -89,7 +89,7 @@ def test_the_reduced_scan_gives_the_same_local_map(world):
         assert b.kept is not None and 0 < len(b.points) < len(a.points)
         np.testing.assert_array_equal(b.points, a.points[b.kept])
         full_map.add_scan(a.T_world_scan, a.points, lab)
-        reduced_map.add_scan(b.T_world_scan, b.points, lab[b.kept])
+        reduced_map.add_scan(b.T_world_scan, b.points, lab[b.kept], reduced=True)
     for x, y in zip(full_map._scans, reduced_map._scans):
         np.testing.assert_array_equal(x.points, y.points)
         np.testing.assert_array_equal(x.labels, y.labels)

@@ -56,7 +56,7 @@ class LabelledSequence:
             labels.append(lab)
         pts, lab = np.concatenate(chunks), np.concatenate(labels)
         near = np.einsum("ij,ij->i", pts, pts) < max_range**2
-        pts, lab, _ = geometry.voxel_downsample(pts[near], voxel, lab[near])
+        pts, lab, _ = geometry.voxel_downsample(pts, voxel, lab, rows=near)
         return LabelledCloud(pts.astype(np.float32), lab)
 
     def _downsampled(self, k: int, voxel: float, max_range: float) -> tuple[np.ndarray, np.ndarray]:

@@ -100,7 +100,7 @@ class PlaceWorld:
             labels.append(scan.labels)
         points, lab = np.concatenate(chunks), np.concatenate(labels)
         near = np.einsum("ij,ij->i", points, points) < self.max_range**2
-        points, lab, _ = geometry.voxel_downsample(points[near], self.voxel_size, lab[near])
+        points, lab, _ = geometry.voxel_downsample(points, self.voxel_size, lab, rows=near)
         return PlaceMap(LocalMap(points.astype(np.float32), lab.astype(np.uint32)), T_map, float(s))
 
 
