@@ -158,6 +158,10 @@ class LoopClosureConfig(Section):
     chain_agree_m: float = Field(0.5, ge=0, description="... the graph's own guess instead when it is this near "
                                  "the carried-over pose (m) ...")
     chain_agree_deg: float = Field(2.0, ge=0, description="... and this near (deg)")
+    min_loop_spacing_m: float = Field(0.0, ge=0, description="a keyframe less than this far (odometry travel) after "
+                                      "the query of the latest loop in the graph is described and indexed, not "
+                                      "verified (hdl_graph_slam's accum_distance_thresh): a revisit then gets a loop "
+                                      "every this many metres instead of every keyframe; 0: verify every keyframe")
 
 
 class VerificationConfig(Section):

@@ -104,6 +104,8 @@ class LoopCloser:
         self._record_query(kf, candidates)
         self.index.add(kf.id, kf.stamp, description)
         self.keyframes.append(kf)
+        if self._spaced_out(kf):
+            return []
         records = []
         for cand in candidates:
             if cand.distance > self.max_distance or len(records) >= self.config.max_verifications:
@@ -119,6 +121,14 @@ class LoopCloser:
             if rec.result.accepted and not rec.in_map:
                 self.last_loop = rec
         return records
+
+    def _spaced_out(self, kf: Keyframe) -> bool:
+        """Whether `kf` is nearer than `min_loop_spacing_m` of travel after the query of the latest
+        accepted loop that is still in the graph (its handle is set): no verification then."""
+        loop, spacing = self.last_loop, self.config.min_loop_spacing_m
+        if spacing <= 0 or loop is None or loop.handle is None or not loop.result.accepted:
+            return False
+        return kf.travelled - self.keyframes[loop.query].travelled < spacing
 
     def _chained(self, kf: Keyframe, match: Keyframe, graph_pose) -> np.ndarray | None:
         """T_match_query carried over from the latest accepted loop (`chain_guess`) when it is
