@@ -5,7 +5,10 @@ KISS-ICP's and small_gicp's Python bindings hold the GIL (two threads running KI
 the time of one), so the back-end (local maps, descriptors, ICP verification, iSAM2) can only run
 beside the odometry in another process. The worker registers scans in the order they are
 submitted and hands results back in that order: the poses are those of the same odometry in
-this process fed the same scans (up to the round-off of parallel sums, ~1e-13 m).
+this process fed the same scans (up to the round-off of parallel sums, ~1e-13 m). Scans travel
+through shared memory (`slam.scan_transport`): the worker deskews each in place, and does
+nothing the back-end can do, since on two cores the worker is the slower of the two outside
+revisits.
 
 `InlineOdometry` is the same interface without a process (the library default, and the
 fallback when the worker cannot start).
@@ -98,13 +101,21 @@ def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> N
 
 
 def _answer(model, msg: tuple, slots: AttachedSlots, reduction: tuple[float, float] | None) -> tuple:
-    """Register one scan message. Views of a shared slot live only in this call: the slot may be
+    """Register one scan message. A scan in a shared slot gets its deskewed sweep written back
+    in place, and the answer ("deskewed", T, sigma, seconds) carries no points: the back-end
+    reads them from the slot and takes the local map's subset itself (it has time to spare
+    where the worker has none). Views of the slot live only in this call: the slot may be
     refilled (or unmapped) once the answer is sent."""
     if msg[0] == "shared":
         points, *times = slots.arrays(msg[1])
-        times = times[0] if times else None
-    else:
-        _, points, times = msg
+        start = time.perf_counter()
+        out = model.register(points, times[0] if times else None)
+        if out.points.shape == points.shape:
+            if out.points is not points:
+                points[...] = out.points
+            return "deskewed", out.T_world_scan, out.sigma, time.perf_counter() - start
+        return "ok", out.T_world_scan, out.points, out.sigma, None, time.perf_counter() - start
+    _, points, times = msg
     start = time.perf_counter()
     out = _register(model, points, times, reduction)
     return "ok", out.T_world_scan, out.points, out.sigma, out.kept, time.perf_counter() - start
@@ -157,6 +168,7 @@ class BackgroundOdometry:
     def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
         """Copy the scan into a shared-memory slot for the worker (through the pipe, pickled,
         when shared memory has no room: see `scan_transport`)."""
+        points = np.asarray(points, dtype=np.float64)  # the slot takes the deskewed sweep back
         shared = self._slots.put([points] if timestamps is None else [points, timestamps])
         self._outbox.put(("scan", points, timestamps) if shared is None else ("shared", shared))
         self.in_flight += 1
@@ -177,8 +189,12 @@ class BackgroundOdometry:
             self.close()
             raise SlamError(f"the odometry worker failed:\n{msg[1]}")
         self.in_flight -= 1
+        if msg[0] == "deskewed":  # the sweep is back in its slot, deskewed
+            _, T, sigma, seconds = msg
+            points, kept = self._slots.oldest()[0].copy(), None
+        else:
+            _, T, points, sigma, kept, seconds = msg
         self._slots.release_oldest()
-        _, T, points, sigma, kept, seconds = msg
         return OdometryResult(T, points, sigma, kept), seconds
 
     def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:

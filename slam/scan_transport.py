@@ -8,7 +8,9 @@ name and the arrays' layout go down the pipe.
 
 `SharedSlots` (the back-end's side) keeps one slot per scan in flight and reuses a slot once its
 scan's result is back (`release_oldest`); `AttachedSlots` (the worker's side) maps slots by name
-and gives the arrays as views, valid until the worker answers that scan.
+and gives the arrays as views, valid until the worker answers that scan. The worker may write
+into them: it puts the deskewed sweep back in place of the raw one, for the back-end to read
+(`oldest`) before it frees the slot.
 """
 from __future__ import annotations
 
@@ -52,7 +54,8 @@ class SharedSlots:
 
     def __init__(self) -> None:
         self._free: list[shared_memory.SharedMemory] = []
-        self._busy: deque[shared_memory.SharedMemory | None] = deque()
+        # per scan in flight: its slot and array layout (None, None: it went through the pipe)
+        self._busy: deque[tuple[shared_memory.SharedMemory | None, list | None]] = deque()
         self._retired: list[str] = []  # unlinked here; the worker is told to unmap them with the next scan
 
     def put(self, arrays: list[np.ndarray]) -> tuple | None:
@@ -62,7 +65,7 @@ class SharedSlots:
         if slot is None:
             slot = self._new(int(size * _HEADROOM))
             if slot is None:
-                self._busy.append(None)
+                self._busy.append((None, None))
                 return None
         else:
             self._free.remove(slot)
@@ -70,9 +73,15 @@ class SharedSlots:
         for a, offset in zip(arrays, offsets):
             np.ndarray(a.shape, a.dtype, buffer=slot.buf, offset=offset)[...] = a
             specs.append((offset, a.shape, a.dtype.str))
-        self._busy.append(slot)
+        self._busy.append((slot, specs))
         retired, self._retired = self._retired, []
         return slot.name, specs, retired
+
+    def oldest(self) -> list[np.ndarray]:
+        """Views of the arrays of the oldest scan in flight (the worker may have written into
+        them), valid until `release_oldest`; [] if it went through the pipe."""
+        slot, specs = self._busy[0]
+        return [] if slot is None else _views(slot.buf, specs)
 
     def _new(self, size: int) -> shared_memory.SharedMemory | None:
         if self._free:  # every free slot is too small: replace the smallest
@@ -91,12 +100,12 @@ class SharedSlots:
 
     def release_oldest(self) -> None:
         """The oldest scan's result is back: the worker is done with its slot."""
-        slot = self._busy.popleft()
+        slot, _ = self._busy.popleft()
         if slot is not None:
             self._free.append(slot)
 
     def close(self) -> None:
-        for slot in [*self._free, *(s for s in self._busy if s is not None)]:
+        for slot in [*self._free, *(s for s, _ in self._busy if s is not None)]:
             self._drop(slot)
         self._free, self._busy = [], deque()
 
@@ -107,6 +116,10 @@ class SharedSlots:
             slot.unlink()
         except FileNotFoundError:
             pass
+
+
+def _views(buf, specs: list) -> list[np.ndarray]:
+    return [np.ndarray(tuple(shape), np.dtype(dtype), buffer=buf, offset=offset) for offset, shape, dtype in specs]
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -137,8 +150,7 @@ class AttachedSlots:
                 self._close(slot)
         if name not in self._slots:
             self._slots[name] = _attach(name)
-        buf = self._slots[name].buf
-        return [np.ndarray(tuple(shape), np.dtype(dtype), buffer=buf, offset=offset) for offset, shape, dtype in specs]
+        return _views(self._slots[name].buf, specs)
 
     def close(self) -> None:
         for slot in self._slots.values():

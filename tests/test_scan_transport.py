@@ -54,16 +54,23 @@ def test_the_worker_reads_shared_and_piped_scans_alike(monkeypatch, room):
     walls = np.c_[rng.uniform(-30, 30, 8000), np.full(8000, 12.0), rng.uniform(-1.7, 4, 8000)]
     ends = np.c_[np.full(8000, 25.0), rng.uniform(-12, 12, 8000), rng.uniform(-1.7, 4, 8000)]
     scan = np.vstack([ground, walls, walls * [1, -1, 1], ends, ends * [-1, 1, 1]])  # a closed yard
-    inline, background = InlineOdometry(cfg.data, cfg.odometry), BackgroundOdometry(cfg.data, cfg.odometry)
+    times = np.linspace(0.0, 1.0, len(scan))
+    inline = InlineOdometry(cfg.data, cfg.odometry)
+    background = BackgroundOdometry(cfg.data, cfg.odometry, reduction=(30.0, 0.5))
     try:
         for k in range(4):
             moved = scan - [0.3 * k, 0.0, 0.0]
-            inline.submit(moved, None)
-            background.submit(moved, None)
+            inline.submit(moved, times)
+            background.submit(moved, times)
         for _ in range(4):
             want, got = inline.result()[0], background.result()[0]
             np.testing.assert_allclose(got.T_world_scan, want.T_world_scan, atol=1e-6)
-            np.testing.assert_array_equal(got.points, want.points)
+            if room:  # the deskewed sweep came back through its slot, whole: the back-end subsets it
+                assert got.kept is None
+                np.testing.assert_array_equal(got.points, want.points)
+            else:  # through the pipe, only the local map's subset travels
+                assert got.kept is not None and 0 < len(got.kept) < len(scan)
+                np.testing.assert_array_equal(got.points, want.points[got.kept])
         assert want.T_world_scan[0, 3] > 0.5  # it registered the motion (0.9 m)
     finally:
         background.close()
