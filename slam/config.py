@@ -141,9 +141,9 @@ class LoopClosureConfig(Section):
     pse_match: PseMatchConfig = PseMatchConfig()
     num_candidates: int = Field(10, ge=1, description="nearest keys re-ranked by the full distance")
     max_verifications: int = Field(2, ge=1, description="best candidates per query sent to ICP")
-    max_accepted: int | None = Field(None, ge=1, description="... stopping after this many are accepted (None: all "
-                                     "of them). 1 halves the ICP calls of a revisit, but not the time (the second "
-                                     "candidate starts chained, GICP alone): full demo 14.37 against 14.35 scans/s")
+    max_accepted: int | None = Field(1, ge=1, description="... stopping after this many are accepted (None: all of "
+                                     "them): one loop per query is enough for the graph, and the second candidate's "
+                                     "map would be prepared for ICP for nothing")
     max_descriptor_distance: float | None = Field(
         None, gt=0, description="candidates farther are not verified; default: the descriptor's own "
                                 "(scan-context 0.5, pse-match 0.8)")
@@ -158,10 +158,11 @@ class LoopClosureConfig(Section):
     chain_agree_m: float = Field(0.5, ge=0, description="... the graph's own guess instead when it is this near "
                                  "the carried-over pose (m) ...")
     chain_agree_deg: float = Field(2.0, ge=0, description="... and this near (deg)")
-    min_loop_spacing_m: float = Field(0.0, ge=0, description="a keyframe less than this far (odometry travel) after "
+    min_loop_spacing_m: float = Field(4.0, ge=0, description="a keyframe less than this far (odometry travel) after "
                                       "the query of the latest loop in the graph is described and indexed, not "
-                                      "verified (hdl_graph_slam's accum_distance_thresh): a revisit then gets a loop "
-                                      "every this many metres instead of every keyframe; 0: verify every keyframe")
+                                      "verified (hdl_graph_slam's accum_distance_thresh): a revisit gets a loop every "
+                                      "this many metres instead of every keyframe (2 m), for half the ICP; 0: verify "
+                                      "every keyframe")
 
 
 class VerificationConfig(Section):

@@ -113,10 +113,12 @@ def test_max_accepted_stops_verifying_a_query(closer, monkeypatch, max_accepted,
 def test_loops_are_spaced_by_travel_after_one_in_the_graph(closer):
     lc, _ = closer
     kf = lc.keyframes  # 2 m apart; the latest loop's query is keyframe 60
-    assert not lc._spaced_out(kf[61])  # spacing 0 (the default): every keyframe is verified
     lc.config = lc.config.model_copy(update={"min_loop_spacing_m": 5.0})
     assert not lc._spaced_out(kf[61])  # the loop is not in the graph: nothing to space from
     lc.last_loop.handle = 0
+    lc.config = lc.config.model_copy(update={"min_loop_spacing_m": 0.0})
+    assert not lc._spaced_out(kf[61])  # spacing 0: every keyframe is verified
+    lc.config = lc.config.model_copy(update={"min_loop_spacing_m": 5.0})
     assert lc._spaced_out(kf[61]) and lc._spaced_out(kf[62])  # 2 m and 4 m after it
     assert not lc._spaced_out(kf[63])  # 6 m
     lc.last_loop.result.accepted = False  # overturned: the next keyframe looks for a loop again
