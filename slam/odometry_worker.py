@@ -80,9 +80,10 @@ class InlineOdometry:
 
 
 def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> None:
-    """The worker's loop: ("scan", points, times) or ("shared", slot message: see
-    `scan_transport`) -> ("ok", T, points, sigma, kept, seconds); ("prime", scans) -> nothing;
-    None -> exit. An exception is sent back as ("error", text)."""
+    """The worker's loop: ("shared", slot message: see `scan_transport`) -> ("deskewed", T,
+    sigma, seconds), the points left in the slot; ("scan", points, times), pickled ->
+    ("ok", T, points, sigma, kept, seconds); ("prime", scans) -> nothing; None -> exit. An
+    exception is sent back as ("error", text)."""
     slots = AttachedSlots()
     try:
         model = make_odometry(DataConfig(**data), OdometryConfig(**odometry))

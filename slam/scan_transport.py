@@ -2,7 +2,7 @@
 
 A scan sent down a `multiprocessing` pipe is pickled (copied twice), written in pipe-sized chunks
 and unpickled: ~10 ms of the sender's CPU and ~3.5 ms of the receiver's for a 110k-point scan
-(float64 points and times, 3.5 MB), measured on the 2-core CI machine. Copied into a
+(float64 points and times, 3.5 MB), measured on this project's 2-core machines. Copied into a
 shared-memory slot it costs the sender ~0.3 ms, and the worker reads it in place; only the slot's
 name and the arrays' layout go down the pipe.
 
