@@ -36,6 +36,7 @@ from slam.scan_transport import AttachedSlots, SharedSlots
 logger = logging.getLogger(__name__)
 
 _POLL_S = 0.5  # how often a waiting back-end checks that the worker is still alive
+_BEHIND = 2  # results waiting unread that make the back-end the slower side (see submit)
 
 
 def _register(model, points: np.ndarray, timestamps: np.ndarray | None,
@@ -80,8 +81,8 @@ class InlineOdometry:
 
 
 def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> None:
-    """The worker's loop: ("shared", slot message: see `scan_transport`) -> ("deskewed", T,
-    sigma, seconds), the points left in the slot; ("scan", points, times), pickled ->
+    """The worker's loop: ("shared", slot message: see `scan_transport`, subset wanted) ->
+    ("deskewed", T, sigma, kept, seconds), the points left in the slot; ("scan", points, times), pickled ->
     ("ok", T, points, sigma, kept, seconds); ("prime", scans) -> nothing; None -> exit. An
     exception is sent back as ("error", text)."""
     slots = AttachedSlots()
@@ -103,9 +104,10 @@ def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> N
 
 def _answer(model, msg: tuple, slots: AttachedSlots, reduction: tuple[float, float] | None) -> tuple:
     """Register one scan message. A scan in a shared slot gets its deskewed sweep written back
-    in place, and the answer ("deskewed", T, sigma, seconds) carries no points: the back-end
-    reads them from the slot and takes the local map's subset itself (it has time to spare
-    where the worker has none). Views of the slot live only in this call: the slot may be
+    in place, and the answer ("deskewed", T, sigma, kept, seconds) carries no points: the
+    back-end reads them from the slot. It takes the local map's subset itself (kept None),
+    unless the message asks the worker to (the back-end is behind: see
+    `BackgroundOdometry.submit`). Views of the slot live only in this call: the slot may be
     refilled (or unmapped) once the answer is sent."""
     if msg[0] == "shared":
         points, *times = slots.arrays(msg[1])
@@ -114,7 +116,12 @@ def _answer(model, msg: tuple, slots: AttachedSlots, reduction: tuple[float, flo
         if out.points.shape == points.shape:
             if out.points is not points:
                 points[...] = out.points
-            return "deskewed", out.T_world_scan, out.sigma, time.perf_counter() - start
+            kept = None
+            if msg[2] and reduction is not None:  # the back-end is behind: the subset is ours to take
+                from slam.local_map import scan_subset
+
+                kept = scan_subset(points, *reduction)
+            return "deskewed", out.T_world_scan, out.sigma, kept, time.perf_counter() - start
         return "ok", out.T_world_scan, out.points, out.sigma, None, time.perf_counter() - start
     _, points, times = msg
     start = time.perf_counter()
@@ -168,10 +175,15 @@ class BackgroundOdometry:
 
     def submit(self, points: np.ndarray, timestamps: np.ndarray | None) -> None:
         """Copy the scan into a shared-memory slot for the worker (through the pipe, pickled,
-        when shared memory has no room: see `scan_transport`)."""
+        when shared memory has no room: see `scan_transport`).
+
+        Which side takes the local map's subset of it (`reduction`) follows which side is
+        behind: the worker when results are waiting here unread (the back-end is the slower,
+        in a revisit's ICP), else the back-end (the worker is the slower, everywhere else)."""
         points = np.asarray(points, dtype=np.float64)  # the slot takes the deskewed sweep back
         shared = self._slots.put([points] if timestamps is None else [points, timestamps])
-        self._outbox.put(("scan", points, timestamps) if shared is None else ("shared", shared))
+        behind = self._inbox.qsize() >= _BEHIND
+        self._outbox.put(("scan", points, timestamps) if shared is None else ("shared", shared, behind))
         self.in_flight += 1
 
     def result(self) -> tuple[OdometryResult, float]:
@@ -191,8 +203,9 @@ class BackgroundOdometry:
             raise SlamError(f"the odometry worker failed:\n{msg[1]}")
         self.in_flight -= 1
         if msg[0] == "deskewed":  # the sweep is back in its slot, deskewed
-            _, T, sigma, seconds = msg
-            points, kept = self._slots.oldest()[0].copy(), None
+            _, T, sigma, kept, seconds = msg
+            sweep = self._slots.oldest()[0]
+            points = sweep.copy() if kept is None else sweep[kept]
         else:
             _, T, points, sigma, kept, seconds = msg
         self._slots.release_oldest()

@@ -44,8 +44,12 @@ def test_without_room_the_scan_goes_through_the_pipe(monkeypatch):
     sender.close()
 
 
-@pytest.mark.parametrize("room", [True, False])
-def test_the_worker_reads_shared_and_piped_scans_alike(monkeypatch, room):
+@pytest.mark.parametrize("room, behind", [(True, False), (True, True), (False, False)])
+def test_the_worker_reads_shared_and_piped_scans_alike(monkeypatch, room, behind):
+    """behind: the back-end has results waiting unread, so the worker takes the subset."""
+    import slam.odometry_worker as worker
+
+    monkeypatch.setattr(worker, "_BEHIND", 0 if behind else 10**6)
     if not room:
         monkeypatch.setattr(transport, "_room_for", lambda nbytes: False)
     cfg = load_config(None)
@@ -65,10 +69,10 @@ def test_the_worker_reads_shared_and_piped_scans_alike(monkeypatch, room):
         for _ in range(4):
             want, got = inline.result()[0], background.result()[0]
             np.testing.assert_allclose(got.T_world_scan, want.T_world_scan, atol=1e-6)
-            if room:  # the deskewed sweep came back through its slot, whole: the back-end subsets it
+            if room and not behind:  # the deskewed sweep came back through its slot, whole: the back-end subsets it
                 assert got.kept is None
                 np.testing.assert_array_equal(got.points, want.points)
-            else:  # through the pipe, only the local map's subset travels
+            else:  # the worker took the subset (read from the slot, or sent down the pipe)
                 assert got.kept is not None and 0 < len(got.kept) < len(scan)
                 np.testing.assert_array_equal(got.points, want.points[got.kept])
         assert want.T_world_scan[0, 3] > 0.5  # it registered the motion (0.9 m)
