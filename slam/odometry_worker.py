@@ -6,9 +6,9 @@ the time of one), so the back-end (local maps, descriptors, ICP verification, iS
 beside the odometry in another process. The worker registers scans in the order they are
 submitted and hands results back in that order: the poses are those of the same odometry in
 this process fed the same scans (up to the round-off of parallel sums, ~1e-13 m). Scans travel
-through shared memory (`slam.scan_transport`): the worker deskews each in place, and does
-nothing the back-end can do, since on two cores the worker is the slower of the two outside
-revisits.
+through shared memory (`slam.scan_transport`): the worker deskews each in place, and leaves the
+local map's subset to the back-end unless the back-end is behind (on two cores the worker is the
+slower of the two outside revisits, see `BackgroundOdometry.submit`).
 
 `InlineOdometry` is the same interface without a process (the library default, and the
 fallback when the worker cannot start).
