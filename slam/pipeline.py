@@ -97,9 +97,9 @@ class SlamPipeline:
     def odometry(self):
         """The odometry worker (`slam.odometry_worker`): submit scans, take results in order."""
         if self._worker is None:
-            # an accumulated local map keeps a voxel subset of each scan: a scan the worker returns
-            # through the pipe is only that (through shared memory it comes back whole, and
-            # the local map takes the subset here, see slam.scan_transport)
+            # an accumulated local map keeps a voxel subset of each scan: the worker takes it when
+            # the scan comes back through the pipe, or when this side is behind; otherwise the
+            # scan comes back whole and the local map takes it here (slam.odometry_worker)
             self._worker = get_odometry_worker(self.config.data, self.config.odometry, self.background_odometry,
                                                getattr(self.local_map, "scan_reduction", None))
         return self._worker
