@@ -19,7 +19,7 @@ import numpy as np
 from slam import geometry
 from slam.backend import LoopClosureBackend
 from slam.datasets import get_dataset
-from slam.evaluation import ate
+from slam.evaluation.trajectory import ate
 from slam.simulation import simulate
 
 

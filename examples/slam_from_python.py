@@ -12,7 +12,8 @@ import numpy as np
 
 from slam.config import load_config
 from slam.datasets import get_dataset
-from slam.pipeline import SlamPipeline, resolve_azimuth_times
+from slam.odometry.deskew import resolve_azimuth_times
+from slam.pipeline import SlamPipeline
 
 
 def main(root: str, sequence: str, max_scans: int | None = None) -> None:

@@ -12,8 +12,7 @@ import logging
 
 import numpy as np
 
-from loopclosure.descriptors.base import Description, Descriptor
-from loopclosure.types import LoopCandidate
+from loopclosure.types import Description, Descriptor, LoopCandidate
 
 logger = logging.getLogger(__name__)
 BACKENDS = ("auto", "faiss", "numpy")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -30,3 +31,28 @@ class LoopCandidate:
     match: int
     distance: float
     yaw: float | None = None
+
+
+@dataclass
+class Description:
+    """What a descriptor computes for one place.
+
+    vector: (D,) float32 global descriptor, rows comparable by Euclidean distance (for `describe`).
+    key: (K,) float32 retrieval key (may equal vector).
+    extra: descriptor-specific data for `distance` (e.g. the full Scan Context matrix).
+    """
+
+    vector: np.ndarray
+    key: np.ndarray
+    extra: Any = None
+
+
+@runtime_checkable
+class Descriptor(Protocol):
+    name: str
+
+    def describe(self, local_map: LocalMap) -> Description: ...
+
+    def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
+        """(distance, yaw in radians of the query sensor in the match sensor frame, or None)."""
+        ...

@@ -24,7 +24,7 @@ from slam import geometry
 from slam.config import SlamConfig, dump_config, load_config
 from slam.datasets.base import Frame, check_points
 from slam.errors import DataError
-from slam.loop_closer import LoopRecord
+from slam.loops import LoopRecord
 from slam.pipeline import SlamPipeline
 from slam.session import Session, build_session, check_compatible, load_session, save_session
 

@@ -71,7 +71,7 @@ class KeyframeConfig(Section):
 
 
 class DomConfig(Section):
-    """The dynamic occupancy map (slam/dom.py has the model)."""
+    """The dynamic occupancy map (slam/local_maps/dom.py has the model)."""
 
     leaf_size: float = Field(0.3, gt=0, description="leaf edge (m)")
     extent_m: float = Field(70.0, gt=0, description="leaves farther than this horizontally from the robot are dropped (m)")

@@ -21,7 +21,7 @@ from scipy.stats import chi2
 from slam import geometry
 from slam.config import ConsistencyConfig
 from slam.keyframes import Keyframe
-from slam.loop_closer import LoopRecord
+from slam.loops import LoopRecord
 from slam.pose_graph import PoseGraph, sigmas_to_information
 from verification.types import VerificationResult
 

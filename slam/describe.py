@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from loopclosure.descriptors import get_descriptor
+from loopclosure.descriptors.base import get_descriptor
 from loopclosure.types import LocalMap
 from slam.config import SlamConfig
 from slam.datasets.base import Dataset

@@ -2,52 +2,20 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-
 import numpy as np
 
-from loopclosure.descriptors import get_descriptor
+from loopclosure.descriptors.base import get_descriptor
 from loopclosure.index import DescriptorIndex
 from loopclosure.types import LoopCandidate
 from slam.config import LoopClosureConfig, VerificationConfig
 from slam.geometry import pose_error
 from slam.keyframes import Keyframe
+from slam.loops import LoopRecord, RetrievalRecord
 from slam.timing import StageTimer
 from verification.initial_guess import chain_guess, graph_guess, initial_guesses
-from verification.types import VerificationResult
 from verification.verifier import get_verifier
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class LoopRecord:
-    """One verified candidate: keyframe ids, their scan indices, the descriptor distance, the outcome."""
-
-    query: int
-    match: int
-    query_scan: int
-    match_scan: int
-    distance: float
-    result: VerificationResult
-    in_map: bool = False  # the match is a keyframe of a saved session (match_scan indexes its scans)
-    injected: bool = False  # a wrong loop planted for testing (consistency.inject_outliers)
-    chi2: float | None = None  # Mahalanobis distance^2 of the loop against the graph, when gated
-    handle: int | None = None  # the loop's factor in the pose graph while it is there
-    verified: bool = False  # ICP's verdict (result.accepted may be overturned by the consistency checks)
-
-    def __post_init__(self):
-        self.verified = bool(self.result.accepted)
-
-
-@dataclass
-class RetrievalRecord:
-    """Top-1 retrieval of one keyframe query (for loop precision/recall), scan indices."""
-
-    query_scan: int
-    match_scan: int
-    distance: float
-    eligible_upto_scan: int  # scans <= this one were searchable (-1: none)
 
 
 def descriptor_params(config: LoopClosureConfig) -> dict:
@@ -73,7 +41,7 @@ class LoopCloser:
         self.queries: list[RetrievalRecord] = []
         self.first_id = 0  # ids below are a saved map's keyframes
         self.implausible = 0  # candidates skipped: farther in the graph than the odometry can drift
-        self.stored = None  # slam.resume.ResumeState: ICP results of a resumed run, used instead of ICP
+        self.stored = None  # slam.results.resume.ResumeState: ICP results of a resumed run, used instead of ICP
         self.last_loop: LoopRecord | None = None  # the latest accepted loop within this run (chain_guess)
 
     def add_map(self, session) -> None:

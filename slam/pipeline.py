@@ -11,10 +11,11 @@ from slam.config import SlamConfig
 from slam.consistency import LoopConsistency
 from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
-from slam.local_map import get_local_map
-from slam.loop_closer import LoopCloser, LoopRecord
-from slam.odometry import azimuth_timestamps, to_mid_sweep
-from slam.odometry_worker import get_odometry_worker
+from slam.local_maps.builders import get_local_map
+from slam.loop_closer import LoopCloser
+from slam.loops import LoopRecord
+from slam.odometry.deskew import sweep_times, to_mid_sweep, wants_deskew
+from slam.odometry.worker import get_odometry_worker
 from slam.pose_graph import PoseGraph, odometry_information
 from slam.session import Session
 from slam.timing import StageTimer
@@ -32,19 +33,6 @@ class ScanResult:
     loops: list[LoopRecord] = field(default_factory=list)
 
 
-def resolve_azimuth_times(config: SlamConfig, dataset) -> bool:
-    """config.data.azimuth_timestamps: always / never, or auto = what the reader declares (`azimuth_times`)."""
-    mode = config.data.azimuth_timestamps
-    return mode == "always" or (mode == "auto" and bool(getattr(dataset, "azimuth_times", False)))
-
-
-def sweep_times(frame: Frame, azimuth_times: bool) -> np.ndarray | None:
-    """The frame's per-point sweep times, else with `azimuth_times` times derived from azimuth."""
-    if frame.timestamps is None and azimuth_times:
-        return azimuth_timestamps(frame.points)
-    return frame.timestamps
-
-
 class SlamPipeline:
     """Feed scans in order with `process_scan` (our odometry, `odometry.kind`) or `process_pose` (poses from
     an odometry of your own); read poses at any time.
@@ -59,7 +47,7 @@ class SlamPipeline:
         """azimuth_times: derive per-point times from azimuth for frames without them (see
         `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset.
         session: a saved map to close loops into; it stays fixed, this run is joined to it.
-        background_odometry: run the odometry in a worker process (slam.odometry_worker), so that
+        background_odometry: run the odometry in a worker process (slam.odometry.worker), so that
         `submit_scan` can go ahead of `complete_scan`; call `close` at the end."""
         self.config = config
         self.azimuth_times = azimuth_times
@@ -95,11 +83,11 @@ class SlamPipeline:
 
     @property
     def odometry(self):
-        """The odometry worker (`slam.odometry_worker`): submit scans, take results in order."""
+        """The odometry worker (`slam.odometry.worker`): submit scans, take results in order."""
         if self._worker is None:
             # an accumulated local map keeps a voxel subset of each scan: the worker takes it when
             # the scan comes back through the pipe, or when this side is behind; otherwise the
-            # scan comes back whole and the local map takes it here (slam.odometry_worker)
+            # scan comes back whole and the local map takes it here (slam.odometry.worker)
             self._worker = get_odometry_worker(self.config.data, self.config.odometry, self.background_odometry,
                                                getattr(self.local_map, "scan_reduction", None))
         return self._worker
@@ -177,7 +165,7 @@ class SlamPipeline:
     def _deskew(self, points: np.ndarray, times: np.ndarray | None, delta: np.ndarray) -> np.ndarray:
         """The sweep moved to mid-sweep with the motion `delta` over it, when it has per-point
         times and `data.deskew` is on (else as given)."""
-        if times is None or not self.config.data.deskew or len(times) != len(points):
+        if not wants_deskew(points, times, self.config.data.deskew):
             return points
         with self.timer("deskew"):
             return to_mid_sweep(points, times, delta)

@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loopclosure.descriptors import get_descriptor
+from loopclosure.descriptors.base import get_descriptor
 from loopclosure.index import DescriptorIndex
 from slam.config import LocalMapConfig, SlamConfig
 from slam.geometry import make, rot_z
-from slam.local_map import get_local_map
+from slam.local_maps.builders import get_local_map
 from slam.loop_closer import descriptor_params
 from slam.session import Session, check_compatible
 from verification.verifier import get_verifier

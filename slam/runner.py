@@ -14,13 +14,14 @@ from slam import geometry
 from slam.config import SlamConfig, dump_config
 from slam.datasets.base import Dataset
 from slam.errors import BadScanError, DataError, SlamError
-from slam.outputs import ResultsWriter, results_dir
-from slam.pipeline import SlamPipeline, resolve_azimuth_times
-from slam.run_metrics import run_metrics
-from slam.resume import load_resume
+from slam.results.writer import ResultsWriter, results_dir
+from slam.odometry.deskew import resolve_azimuth_times
+from slam.pipeline import SlamPipeline
+from slam.results.metrics import run_metrics
+from slam.results.resume import load_resume
 from slam.session import Session, build_session, check_compatible, save_session
 from slam.timing import peak_memory_mb
-from slam.viewer import NullViewer, Viewer, get_viewer
+from slam.viewer.base import NullViewer, Viewer, get_viewer
 
 logger = logging.getLogger(__name__)
 
@@ -191,12 +192,12 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
                  save_rrd: Path | None = None, resume: bool = False) -> RunSummary:
     """Run SLAM over `dataset`, writing the results folder as it goes; returns a summary.
 
-    odometry: an ExternalOdometry (slam.datasets.odometry_source) to use instead of KISS-ICP.
+    odometry: an ExternalOdometry (slam.odometry.external) to use instead of KISS-ICP.
     session: a saved map to close loops into (this run is joined to it); save_to: write the
     session of this run (joined with `session` when it was aligned to it) into this folder.
     viewer: stream the run to a live rerun viewer; save_rrd: write a rerun recording (.rrd) there.
     resume: `output` holds an interrupted run of the same config: replay what it wrote (see
-    slam.resume), then go on from the first scan it had not done.
+    slam.results.resume), then go on from the first scan it had not done.
     """
     if session is not None:
         check_compatible(session, config.loop_closure.descriptor)
@@ -274,10 +275,10 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
 
 
 def _write_report(folder: Path, pipeline: SlamPipeline, dataset: Dataset, n: int, config: SlamConfig) -> None:
-    """retrieval.csv, ground_truth_kitti.txt, plots and report.html (slam/report.py): extras that
+    """retrieval.csv, ground_truth_kitti.txt, plots and report.html (slam/report/html.py): extras that
     are rebuilt from the folder by `pse-slam report`, so a failure here is a warning, never the run's."""
-    from slam.report import write_report
-    from slam.report_data import RETRIEVAL, write_ground_truth, write_retrieval
+    from slam.report.html import write_report
+    from slam.report.data import RETRIEVAL, write_ground_truth, write_retrieval
 
     try:
         gt = dataset.gt_poses

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.descriptors.base import Description
+from loopclosure.types import Description
 from loopclosure.types import LocalMap
 from slam import geometry
 from slam.errors import ConfigError, DataError

@@ -165,7 +165,7 @@ def test_aliasing_sequence_written_with_its_world(tmp_path: Path):
 
 
 def test_cli_simulate_corridor(tmp_path: Path):
-    from slam.cli import app
+    from slam.cli.main import app
 
     runner = CliRunner()
     res = runner.invoke(app, ["simulate", str(tmp_path / "c"), "--world", "corridor", "--scans", "3"])

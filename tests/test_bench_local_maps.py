@@ -4,7 +4,7 @@ import json
 
 from typer.testing import CliRunner
 
-from slam.cli import app
+from slam.cli.main import app
 from slam.simulation import SimParams, simulate
 
 TINY = SimParams(blocks_x=2, blocks_y=2, num_beams=16, azimuth_steps=360)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from slam import bench_places
-from slam.bench_places import REFERENCE, Method, Pass, make_setup, recall_hits, run_bench, top_k, true_match_ranks
-from slam.cli import app
+from slam.bench import places as bench_places
+from slam.bench.places import REFERENCE, Method, Pass, make_setup, recall_hits, run_bench, top_k, true_match_ranks
+from slam.cli.main import app
 from slam.errors import ConfigError
 from slam.simulation import SimParams
 from slam.simulation.places import PlaceWorld

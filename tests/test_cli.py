@@ -8,7 +8,7 @@ import yaml
 from typer.testing import CliRunner
 
 from slam import __version__
-from slam.cli import app
+from slam.cli.main import app
 from slam.simulation import SimParams, simulate
 
 TINY = SimParams(num_scans=30, num_beams=16, azimuth_steps=400)

@@ -6,7 +6,7 @@ from slam import geometry as g
 from slam.config import ConsistencyConfig
 from slam.consistency import GATE_REASON, GROUP_REASON, LoopConsistency
 from slam.keyframes import Keyframe
-from slam.loop_closer import LoopRecord
+from slam.loops import LoopRecord
 from slam.pose_graph import PoseGraph, sigmas_to_information
 from verification.types import VerificationResult
 

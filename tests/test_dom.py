@@ -6,8 +6,8 @@ import pytest
 
 from loopclosure.semantics.attributes import DYNAMIC, GROUND, STRUCTURE, attributes_from_labels, labels_from_attributes
 from slam.config import LocalMapConfig, load_config
-from slam.dom import DynamicOccupancyMap, RangeImage, retain_factor
-from slam.local_map import AccumulatedLocalMap, DomLocalMap, get_local_map
+from slam.local_maps.dom import DynamicOccupancyMap, RangeImage, retain_factor
+from slam.local_maps.builders import AccumulatedLocalMap, DomLocalMap, get_local_map
 
 STILL = dict(max_retain=1.0, prune_log_odds=0.0)  # no forgetting: log-odds add up exactly
 

@@ -11,9 +11,9 @@ import pytest
 from typer.testing import CliRunner
 
 from slam import geometry
-from slam.cli import app
+from slam.cli.main import app
 from slam.datasets import get_dataset
-from slam.loop_metrics import accepted_loop_errors
+from slam.evaluation.loops import accepted_loop_errors
 from slam.simulation import SimParams, simulate
 
 SMALL = SimParams(blocks_x=3, blocks_y=2, explore_edges=3, revisit_edges=1, num_scans=400,

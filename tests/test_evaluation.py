@@ -1,4 +1,4 @@
-"""Tests of slam.evaluation (trajectory metrics), slam.loop_metrics and slam.evaluation_io (pose files)."""
+"""Tests of slam.evaluation.trajectory (trajectory metrics), slam.evaluation.loops and slam.evaluation.files (pose files)."""
 from __future__ import annotations
 
 import json
@@ -10,9 +10,9 @@ from scipy.spatial.transform import Rotation
 
 from slam import geometry
 from slam.errors import DataError, SlamError
-from slam.evaluation import ate, evaluate_trajectories, kitti_relative_error, rpe
-from slam.evaluation_io import associate, evaluate_files, read_poses, write_kitti, write_tum
-from slam.loop_metrics import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
+from slam.evaluation.trajectory import ate, evaluate_trajectories, kitti_relative_error, rpe
+from slam.evaluation.files import associate, evaluate_files, read_poses, write_kitti, write_tum
+from slam.evaluation.loops import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
                                loop_precision_recall)
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "kitti_poses"

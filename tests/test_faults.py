@@ -97,10 +97,10 @@ def test_bag_topic_that_stops_half_way_is_reported(tmp_path, caplog):
 
 def test_disk_full_is_a_named_error_and_keeps_what_was_written(world, tmp_path, monkeypatch):
     out = tmp_path / "res"
-    import slam.outputs
+    import slam.results.writer
 
     calls = {"n": 0}
-    real = slam.outputs.write_kitti
+    real = slam.results.writer.write_kitti
 
     def full(path, poses):
         calls["n"] += 1
@@ -108,7 +108,7 @@ def test_disk_full_is_a_named_error_and_keeps_what_was_written(world, tmp_path, 
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         real(path, poses)
 
-    monkeypatch.setattr(slam.outputs, "write_kitti", full)
+    monkeypatch.setattr(slam.results.writer, "write_kitti", full)
     config = load_config(None, output={"flush_every_keyframes": 2})
     with pytest.raises(OutputError, match=r"poses_kitti.txt: cannot write results \(disk full\).*--resume"):
         run_sequence(get_dataset("kitti", world, sequence="00"), config, out, progress=False)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from loopclosure.descriptors import get_descriptor
-from loopclosure.descriptors.base import Description
+from loopclosure.types import Description
 from loopclosure.index import DescriptorIndex
 from loopclosure.types import LocalMap
 from slam.geometry import make, rot_z, transform_points

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from loopclosure.descriptors.base import Description
+from loopclosure.types import Description
 from loopclosure.index import DescriptorIndex
 
 

@@ -7,7 +7,8 @@ import pytest
 from slam.config import LoopClosureConfig, VerificationConfig
 from slam.geometry import make, pose_error, rot_z
 from slam.keyframes import Keyframe
-from slam.loop_closer import LoopCloser, LoopRecord
+from slam.loop_closer import LoopCloser
+from slam.loops import LoopRecord
 from slam.timing import StageTimer
 from verification.initial_guess import chain_guess
 from verification.types import VerificationResult

@@ -10,7 +10,7 @@ import pytest
 from slam import geometry
 from slam.config import SlamConfig
 from slam.datasets import get_dataset
-from slam.odometry import make_odometry
+from slam.odometry.kinds import make_odometry
 
 
 @pytest.mark.parametrize("kind", ["kiss-icp", "vgicp"])
@@ -34,7 +34,7 @@ def test_odometry_on_real_kitti00(real_kitti00, kind):
 
 
 def test_deskew_leaves_a_sweep_with_constant_times_alone():
-    from slam.odometry import to_mid_sweep
+    from slam.odometry.deskew import to_mid_sweep
 
     points = np.random.default_rng(0).uniform(-10, 10, (50, 3))
     moved = to_mid_sweep(points, np.zeros(50), np.eye(4))  # KISS-ICP would abort on NaN times
@@ -49,7 +49,7 @@ def test_deskew_is_kiss_icps(yaw, t):
     from kiss_icp.preprocess import Preprocessor
     from scipy.spatial.transform import Rotation
 
-    from slam.odometry import to_mid_sweep
+    from slam.odometry.deskew import to_mid_sweep
 
     rng = np.random.default_rng(1)
     points = rng.uniform(-60, 60, (5000, 3))

@@ -7,10 +7,10 @@ from slam import geometry
 from slam.config import load_config
 from slam.datasets import get_dataset
 from slam.errors import ConfigError
-from slam.evaluation import ate
-from slam.odometry import VgicpOdometry, make_odometry
-from slam.odometry_worker import BackgroundOdometry, InlineOdometry
-from slam.pipeline import sweep_times
+from slam.evaluation.trajectory import ate
+from slam.odometry.kinds import VgicpOdometry, make_odometry
+from slam.odometry.worker import BackgroundOdometry, InlineOdometry
+from slam.odometry.deskew import sweep_times
 from slam.simulation import SimParams, simulate
 
 SMALL = SimParams(num_scans=40, num_beams=32, azimuth_steps=700)

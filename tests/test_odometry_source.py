@@ -11,7 +11,7 @@ from test_datasets import TR, make_cloud, write_bin, write_calib
 
 from slam import geometry
 from slam.datasets import get_dataset
-from slam.datasets.odometry_source import load_bag_odometry, load_odometry
+from slam.odometry.external import load_bag_odometry, load_odometry
 from slam.datasets.poses_io import write_kitti, write_tum
 from slam.datasets.rosbag import read_bag_odometry
 from slam.errors import DataError
@@ -116,7 +116,7 @@ def test_planted_jump_is_reported_at_its_scan(tmp_path: Path, caplog) -> None:
     poses[20:, 0, 3] += 15.0  # +15 m between scans 19 and 20
     poses[30:] = poses[30:] @ geometry.make(geometry.rot_z(np.pi / 2))  # +90 deg between 29 and 30
     write_kitti(tmp_path / "odo.txt", poses)
-    with caplog.at_level(logging.WARNING, logger="slam.datasets.odometry_source"):
+    with caplog.at_level(logging.WARNING, logger="slam.odometry.external"):
         odo = load_odometry(tmp_path / "odo.txt", 40, scan_t - 100.0)
     assert [j.scan for j in odo.jumps] == [20, 30]
     step, turn = odo.jumps
@@ -297,7 +297,7 @@ def test_cli_run_takes_odometry_from_the_bag(tmp_path: Path) -> None:
 
     from typer.testing import CliRunner
 
-    from slam.cli import app
+    from slam.cli.main import app
 
     scan_t = 100.0 + 0.1 * np.arange(12)
     path = write_odometry_bag(tmp_path, False, scan_t, 99.95 + np.arange(0, 1.4, 1 / 15))

@@ -5,8 +5,8 @@ import pytest
 from slam.config import load_config
 from slam.datasets import get_dataset
 from slam.errors import SlamError
-from slam.odometry_worker import BackgroundOdometry, InlineOdometry
-from slam.pipeline import sweep_times
+from slam.odometry.worker import BackgroundOdometry, InlineOdometry
+from slam.odometry.deskew import sweep_times
 from slam.runner import run_sequence
 from slam.simulation import SimParams, simulate
 
@@ -71,7 +71,7 @@ def test_run_with_background_odometry_matches_the_inline_run(world, tmp_path):
 
 def test_the_reduced_scan_gives_the_same_local_map(world):
     """The odometry sends only the voxel subset an accumulated map keeps: the map is unchanged."""
-    from slam.local_map import AccumulatedLocalMap
+    from slam.local_maps.builders import AccumulatedLocalMap
 
     cfg = load_config(None, odometry={"max_num_threads": 1})  # one thread: the two runs give the same bits
     ds = get_dataset("kitti", world, sequence="00")

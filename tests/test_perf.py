@@ -6,14 +6,14 @@ import csv
 import pytest
 from typer.testing import CliRunner
 
-from slam.batch import make_jobs, run_batch
-from slam.bench_pipeline import bench_pipeline, table_rows
-from slam.bench_scale import replay
-from slam.cli import app
+from slam.bench.batch import make_jobs, run_batch
+from slam.bench.pipeline import bench_pipeline, table_rows
+from slam.bench.scale import replay
+from slam.cli.main import app
 from slam.config import load_config
 from slam.datasets import get_dataset
 from slam.errors import ConfigError
-from slam.overrides import apply_overrides, sweep
+from slam.bench.overrides import apply_overrides, sweep
 from slam.simulation import SimParams, simulate
 
 TINY = SimParams(blocks_x=2, blocks_y=2, num_scans=30, num_beams=16, azimuth_steps=360)

@@ -185,7 +185,7 @@ def test_shipped_descriptor_is_yaw_invariant_and_tells_places_apart(place_maps):
 def test_train_tiny_writes_resumable_weights(tmp_path):
     from typer.testing import CliRunner
 
-    from slam.cli import app
+    from slam.cli.main import app
 
     runner = CliRunner()
     args = ["train", "--tiny", "--out", str(tmp_path / "run"), "--cache", str(tmp_path / "cache"), "--worlds", "1-2",

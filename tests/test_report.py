@@ -17,9 +17,9 @@ import yaml
 from PIL import Image
 from typer.testing import CliRunner
 
-from slam import plots
-from slam.cli import app
-from slam.report_data import PLOTS, align_positions, load_run, loop_pr
+from slam.report import plots
+from slam.cli.main import app
+from slam.report.data import PLOTS, align_positions, load_run, loop_pr
 from slam.simulation import SimParams, simulate
 
 WORLD = SimParams(blocks_x=2, blocks_y=2, explore_edges=2, revisit_edges=1, num_beams=16, azimuth_steps=360)
@@ -162,13 +162,13 @@ def test_report_command_compares_runs_and_names_a_missing_metrics_file(short_run
 def test_a_failing_report_leaves_the_run_alone(tmp_path, monkeypatch, caplog):
     from types import SimpleNamespace
 
-    import slam.report
+    import slam.report.html
     from slam.config import SlamConfig
     from slam.runner import _write_report
 
     def broken(folder):
         raise RuntimeError("no fonts")
 
-    monkeypatch.setattr(slam.report, "write_report", broken)
+    monkeypatch.setattr(slam.report.html, "write_report", broken)
     _write_report(tmp_path, SimpleNamespace(loop_closer=None), SimpleNamespace(gt_poses=None), 10, SlamConfig())
     assert "no fonts" in caplog.text and "report not written" in caplog.text

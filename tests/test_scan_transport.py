@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-import slam.scan_transport as transport
+import slam.odometry.transport as transport
 from slam.config import load_config
-from slam.odometry_worker import BackgroundOdometry, InlineOdometry
-from slam.scan_transport import AttachedSlots, SharedSlots
+from slam.odometry.worker import BackgroundOdometry, InlineOdometry
+from slam.odometry.transport import AttachedSlots, SharedSlots
 
 
 def test_arrays_arrive_as_sent_and_slots_are_reused(monkeypatch):
@@ -47,7 +47,7 @@ def test_without_room_the_scan_goes_through_the_pipe(monkeypatch):
 @pytest.mark.parametrize("room, behind", [(True, False), (True, True), (False, False)])
 def test_the_worker_reads_shared_and_piped_scans_alike(monkeypatch, room, behind):
     """behind: the back-end has results waiting unread, so the worker takes the subset."""
-    import slam.odometry_worker as worker
+    import slam.odometry.worker as worker
 
     monkeypatch.setattr(worker, "_BEHIND", 0 if behind else 10**6)
     if not room:

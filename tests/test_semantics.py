@@ -17,7 +17,7 @@ SCENE = SimParams(blocks_x=1, blocks_y=1, margin_trees=10, car_occupancy=1.0, pa
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory) -> tuple[np.ndarray, np.ndarray]:
     """A full-resolution synthetic scan (points (N,3) sensor frame, SemanticKITTI labels (N,))."""
-    from loopclosure.semantics.synthetic import LabelledSequence
+    from slam.training.labelled import LabelledSequence
 
     seq = LabelledSequence(simulate(tmp_path_factory.mktemp("sim"), seed=7, num_scans=2, params=SCENE))
     cloud = seq.scan(1)
@@ -104,10 +104,10 @@ def test_learned_segmenter_ships_small_weights_and_beats_all_ground(scan):
 
 
 def test_learned_segmenter_without_usable_weights_says_how_to_train(tmp_path: Path):
-    with pytest.raises(DataError, match="train_learned"):
+    with pytest.raises(DataError, match="train-segmenter"):
         get_segmenter("learned", weights=tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(DataError, match="train_learned"):
+    with pytest.raises(DataError, match="train-segmenter"):
         get_segmenter("learned", weights=tmp_path / "junk.pt")
 
 

@@ -9,13 +9,13 @@ from typer.testing import CliRunner
 
 from slam import geometry
 from slam.backend import LoopClosureBackend
-from slam.cli import app
+from slam.cli.main import app
 from slam.config import load_config
 from slam.datasets import get_dataset
 from slam.datasets.base import Subsequence
-from slam.datasets.odometry_source import ExternalOdometry
+from slam.odometry.external import ExternalOdometry
 from slam.errors import ConfigError, DataError
-from slam.evaluation import ate
+from slam.evaluation.trajectory import ate
 from slam.relocalize import Relocalizer
 from slam.runner import run_sequence
 from slam.session import load_session

@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
 from slam import geometry
-from slam.cli import app
+from slam.cli.main import app
 from slam.errors import DataError
 from slam.simulation import SimParams
 from slam.simulation.along import build_world_along, pose_track, read_tr, simulate_along

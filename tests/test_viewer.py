@@ -9,7 +9,7 @@ import pytest
 
 from loopclosure.semantics.attributes import GROUND, STRUCTURE
 from slam.config import ViewerConfig
-from slam.viewer import NullViewer, get_viewer
+from slam.viewer.base import NullViewer, get_viewer
 
 
 def test_viewer_is_off_unless_asked_for():
@@ -22,15 +22,15 @@ def test_viewer_is_off_unless_asked_for():
 
 
 def test_a_run_without_viewer_never_imports_rerun():
-    code = ("import sys; from slam.config import ViewerConfig; from slam.viewer import get_viewer; import slam.runner; "
+    code = ("import sys; from slam.config import ViewerConfig; from slam.viewer.base import get_viewer; import slam.runner; "
             "get_viewer(ViewerConfig()); print(sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('rerun', 'rerun_bindings') or m == 'slam.rerun_viewer'))")
+            "('rerun', 'rerun_bindings') or m == 'slam.viewer.rerun_stream'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_projection_image_shows_a_wall_ahead_in_the_structure_colour():
-    from slam.rerun_viewer import ATTRIBUTE_COLORS, projection_image
+    from slam.viewer.rerun_stream import ATTRIBUTE_COLORS, projection_image
 
     y, z = np.meshgrid(np.linspace(-3, 3, 60), np.linspace(-1, 3, 40))
     wall = np.c_[np.full(y.size, 10.0), y.ravel(), z.ravel()]  # 10 m ahead (+x), 6 m wide
@@ -49,7 +49,7 @@ def test_projection_image_shows_a_wall_ahead_in_the_structure_colour():
 
 def test_rerun_recording_of_planted_data_verifies(tmp_path):
     pytest.importorskip("rerun", reason="rerun-sdk not installed (a dependency: pip install -e .)")
-    from slam.rerun_viewer import RerunViewer
+    from slam.viewer.rerun_stream import RerunViewer
 
     rrd = tmp_path / "planted.rrd"
     viewer = RerunViewer(save_rrd=rrd, max_scan_points=500)

@@ -1,4 +1,4 @@
-"""The descriptor protocol and its explicit registry.
+"""The descriptor registry (slam.registry: name -> module); the protocol and `Description` are in loopclosure.types.
 
 A descriptor turns a keyframe's local map into a fixed-size float32 vector plus whatever it needs
 for a finer comparison. Retrieval uses `key` (Euclidean nearest neighbours); `distance` re-ranks
@@ -6,42 +6,15 @@ and may estimate the relative yaw.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from loopclosure.types import Descriptor
+from slam.registry import Registry
 
-import numpy as np
-
-from loopclosure.registry import Registry
-from loopclosure.types import LocalMap
-
-
-@dataclass
-class Description:
-    """What a descriptor computes for one place.
-
-    vector: (D,) float32 global descriptor, rows comparable by Euclidean distance (for `describe`).
-    key: (K,) float32 retrieval key (may equal vector).
-    extra: descriptor-specific data for `distance` (e.g. the full Scan Context matrix).
-    """
-
-    vector: np.ndarray
-    key: np.ndarray
-    extra: Any = None
-
-
-@runtime_checkable
-class Descriptor(Protocol):
-    name: str
-
-    def describe(self, local_map: LocalMap) -> Description: ...
-
-    def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
-        """(distance, yaw in radians of the query sensor in the match sensor frame, or None)."""
-        ...
-
-
-_REGISTRY: Registry[Descriptor] = Registry("descriptor")
-register = _REGISTRY.register
+_REGISTRY: Registry[Descriptor] = Registry("descriptor", {
+    "pse-match": "loopclosure.descriptors.pse_match:PSEMatch",
+    "scan-context": "loopclosure.descriptors.scan_context:ScanContext",
+    "m2dp": "loopclosure.descriptors.m2dp:M2dp",
+    "fast-histogram": "loopclosure.descriptors.fast_histogram:FastHistogram",
+})
 
 
 def available() -> list[str]:

@@ -20,13 +20,12 @@ import logging
 
 import numpy as np
 
-from loopclosure.descriptors.base import Description, register
+from loopclosure.types import Description
 from loopclosure.types import LocalMap
 
 logger = logging.getLogger(__name__)
 
 
-@register("fast-histogram")
 class FastHistogram:
     """Range histogram with 1D Wasserstein distance.
 

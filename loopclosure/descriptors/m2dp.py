@@ -27,7 +27,7 @@ import logging
 
 import numpy as np
 
-from loopclosure.descriptors.base import Description, register
+from loopclosure.types import Description
 from loopclosure.types import LocalMap
 
 logger = logging.getLogger(__name__)
@@ -49,7 +49,6 @@ def pca_frame(centred: np.ndarray) -> np.ndarray:
     return axes
 
 
-@register("m2dp")
 class M2dp:
     """M2DP descriptor; distance is the Euclidean distance between vectors.
 

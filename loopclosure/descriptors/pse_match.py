@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.descriptors.base import Description, register
+from loopclosure.types import Description
 from loopclosure.projection import PROXIMITY, spherical_projection
-from loopclosure.semantics import OBJECT, STATIC_ATTRIBUTES, STRUCTURE, get_segmenter
+from loopclosure.semantics.attributes import OBJECT, STATIC_ATTRIBUTES, STRUCTURE
+from loopclosure.semantics.base import get_segmenter
 from loopclosure.types import LocalMap
 
 logger = logging.getLogger(__name__)
@@ -41,7 +42,6 @@ def weights_path(weights: str | Path) -> Path:
     return path
 
 
-@register("pse-match")
 class PSEMatch:
     """The PSE-Match descriptor with trained weights.
 

@@ -17,13 +17,12 @@ import logging
 
 import numpy as np
 
-from loopclosure.descriptors.base import Description, register
+from loopclosure.types import Description
 from loopclosure.types import LocalMap
 
 logger = logging.getLogger(__name__)
 
 
-@register("scan-context")
 class ScanContext:
     """Scan Context descriptor with yaw-searching column-cosine distance.
 

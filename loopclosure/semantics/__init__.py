@@ -9,7 +9,7 @@ trunks, signs, fences, vegetation), DYNAMIC (cars, people: dropped before descri
 """
 from loopclosure.semantics.attributes import (ATTRIBUTE_NAMES, DYNAMIC, GROUND, OBJECT, STATIC_ATTRIBUTES,
                                               STRUCTURE, UNKNOWN, attributes_from_labels)
-from loopclosure.semantics.base import Segmenter, available_segmenters, get_segmenter, register_segmenter
+from loopclosure.semantics.base import Segmenter, available_segmenters, get_segmenter
 
 __all__ = ["ATTRIBUTE_NAMES", "DYNAMIC", "GROUND", "OBJECT", "STATIC_ATTRIBUTES", "STRUCTURE", "UNKNOWN",
-           "Segmenter", "attributes_from_labels", "available_segmenters", "get_segmenter", "register_segmenter"]
+           "Segmenter", "attributes_from_labels", "available_segmenters", "get_segmenter"]

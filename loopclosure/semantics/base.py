@@ -5,7 +5,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from loopclosure.registry import Registry
+from slam.registry import Registry
 
 
 @runtime_checkable
@@ -22,29 +22,17 @@ class Segmenter(Protocol):
     def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray: ...
 
 
-_REGISTRY: Registry[Segmenter] = Registry("segmenter")
-register_segmenter = _REGISTRY.register
+_REGISTRY: Registry[Segmenter] = Registry("segmenter", {
+    "labels": "loopclosure.semantics.labels:LabelSegmenter",
+    "geometric": "loopclosure.semantics.geometric:GeometricSegmenter",
+    "learned": "loopclosure.semantics.learned:LearnedSegmenter",
+})
 
 
 def available_segmenters() -> list[str]:
-    _load_builtin()
     return _REGISTRY.names()
 
 
 def get_segmenter(name: str, **params) -> Segmenter:
-    """Build the segmenter registered as `name`; raises ConfigError on unknown names."""
-    _load_builtin()
+    """Build the segmenter registered as `name`; ConfigError on unknown names."""
     return _REGISTRY.build(name, **params)
-
-
-def _load_builtin() -> None:
-    """Import the built-in segmenter modules so that they register themselves."""
-    from loopclosure.semantics import labels  # noqa: F401
-    try:
-        from loopclosure.semantics import geometric  # noqa: F401
-    except ImportError:
-        pass
-    try:
-        from loopclosure.semantics import learned  # noqa: F401
-    except ImportError:
-        pass

@@ -11,7 +11,7 @@
    away shows only its lowest 2 m) are STRUCTURE; the rest (poles, trunks, crowns, fences, hedges,
    signs) is OBJECT.
 Points more than 1 m below the ground are UNKNOWN. All of it is vectorised numpy/scipy; a
-100k-point local map takes about 12 ms on one core (benchmarks/segmentation_iou.py). The default
+100k-point local map takes about 12 ms on one core (slam/bench/segmentation_iou.py). The default
 thresholds were tuned on synthetic sequence 2000 (scans and 5-scan maps).
 """
 from __future__ import annotations
@@ -19,7 +19,6 @@ from __future__ import annotations
 import numpy as np
 
 from loopclosure.semantics.attributes import DYNAMIC, GROUND, OBJECT, STRUCTURE, UNKNOWN
-from loopclosure.semantics.base import register_segmenter
 from loopclosure.semantics.grid import Grid
 from loopclosure.semantics.ground import GroundModel
 
@@ -28,7 +27,6 @@ _LOW, _ABOVE_CAR, _TALL = 2, 2, 3  # bands < _LOW: car body; band _ABOVE_CAR: ov
 _GROUND_BLOCK = 2  # ground columns are 2 x 2 object columns
 
 
-@register_segmenter("geometric")
 class GeometricSegmenter:
     """sensor_height (m) and fov_up_deg (the highest beam's elevation) give the highest point that the
     sensor can see over each column; radius (m) bounds the grid; ground_points: how many points

@@ -4,10 +4,8 @@ from __future__ import annotations
 import numpy as np
 
 from loopclosure.semantics.attributes import attributes_from_labels
-from loopclosure.semantics.base import register_segmenter
 
 
-@register_segmenter("labels")
 class LabelSegmenter:
     name = "labels"
 

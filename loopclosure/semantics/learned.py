@@ -3,7 +3,7 @@
 The cloud (a scan or a local map, sensor frame) is projected to a spherical range image (nearest
 point wins), the network predicts an attribute per pixel and every point takes its pixel's class.
 Weights ship in loopclosure/weights/segmenter.pt and are read from there by default (never fetched);
-`python -m loopclosure.semantics.train_learned --out loopclosure/weights/segmenter.pt` rebuilds them.
+`pse-slam train-segmenter --out loopclosure/weights/segmenter.pt` rebuilds them.
 """
 from __future__ import annotations
 
@@ -12,11 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.semantics.base import register_segmenter
 from loopclosure.semantics.range_image import RangeImageSpec, point_classes, project
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "segmenter.pt"
-TRAIN_COMMAND = "python -m loopclosure.semantics.train_learned --out loopclosure/weights/segmenter.pt"
+TRAIN_COMMAND = "pse-slam train-segmenter --out loopclosure/weights/segmenter.pt"
 
 
 def _torch():
@@ -30,7 +29,7 @@ def _torch():
 
 
 def load_model(path: Path | str = DEFAULT_WEIGHTS):
-    """(network in eval mode, RangeImageSpec) from a weights file written by train_learned."""
+    """(network in eval mode, RangeImageSpec) from a weights file written by `pse-slam train-segmenter`."""
     torch = _torch()
     from loopclosure.semantics.range_net import RangeUNet
 
@@ -50,9 +49,8 @@ def load_model(path: Path | str = DEFAULT_WEIGHTS):
     return net.eval(), RangeImageSpec(**blob["spec"])
 
 
-@register_segmenter("learned")
 class LearnedSegmenter:
-    """weights: a file from train_learned (default: the shipped one). num_threads: torch CPU threads
+    """weights: a file from `pse-slam train-segmenter` (default: the shipped one). num_threads: torch CPU threads
     to use (torch's setting is process-wide, so None leaves it alone)."""
 
     name = "learned"

@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from loopclosure.projection import spherical_projection
-from loopclosure.semantics import Segmenter
+from loopclosure.semantics.base import Segmenter
 from loopclosure.types import LocalMap
 
 

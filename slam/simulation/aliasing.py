@@ -26,11 +26,10 @@ import numpy as np
 
 from slam.simulation.ground import StreetGrid, Terrain, add_ground, street_dist
 from slam.simulation.mesh import BUILDING, PARKING, POLE, ROAD, TERRAIN, MeshBuilder
-from slam.simulation.town import _GridLot, add_margin_trees, furnish_side, street_sides
+from slam.simulation.town import World, _GridLot, add_margin_trees, furnish_side, street_sides
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
-    from slam.simulation.world import World
+    from slam.simulation.params import SimParams
 
 CORRIDOR_DEPTH_M = 30.0  # corridor blocks across the long axis
 ROW_DEPTH_M = 6.5  # car park: one parking row, aisle edge to row line
@@ -55,7 +54,6 @@ def _periodic_terrain(rng: np.random.Generator, amplitude: float, pitch_x: float
 
 
 def _repeated(p: SimParams, seed: int) -> World:
-    from slam.simulation.world import World
 
     rng = np.random.default_rng([seed, 0])
     block = rng.uniform(p.block_min_m, p.block_max_m)
@@ -93,7 +91,6 @@ def _repeated(p: SimParams, seed: int) -> World:
 
 
 def _corridor(p: SimParams, seed: int) -> World:
-    from slam.simulation.world import World
 
     rng = np.random.default_rng([seed, 0])
     spans_x = rng.uniform(p.block_min_m, p.block_max_m, p.blocks_x) + p.road_width_m
@@ -126,7 +123,6 @@ def _corridor(p: SimParams, seed: int) -> World:
 
 
 def _car_park(p: SimParams, seed: int) -> World:
-    from slam.simulation.world import World
 
     rng = np.random.default_rng([seed, 0])
     rh = p.road_width_m / 2

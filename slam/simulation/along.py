@@ -32,7 +32,7 @@ from slam.simulation.town import Lot, add_sign, add_street_light, add_tree, draw
 from slam.simulation.world import World
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
 
 log = logging.getLogger(__name__)
 CELL = 0.5  # m, distance map, height grid and fine ground mesh
@@ -451,7 +451,7 @@ def simulate_along(output_dir: Path, poses_cam: np.ndarray, tr: np.ndarray, seed
     stay for the whole drive. Resumable as `simulate`: the manifest holds a hash of poses, Tr and stamps.
     """
     from slam.datasets.poses_io import write_kitti
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
     from slam.simulation.sensor import LabelledScene, Lidar
     from slam.simulation.writer import KittiWriter, velo_to_cam_poses
 

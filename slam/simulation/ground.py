@@ -12,7 +12,7 @@ import numpy as np
 from slam.simulation.mesh import ROAD, SIDEWALK, TERRAIN, MeshBuilder
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
 
 
 @dataclass

@@ -15,7 +15,7 @@ import numpy as np
 
 from loopclosure.types import LocalMap
 from slam import geometry
-from slam.simulation import SimParams
+from slam.simulation.params import SimParams
 
 
 @dataclass

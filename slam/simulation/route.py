@@ -15,9 +15,9 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
     from slam.simulation.ground import Terrain
-    from slam.simulation.world import World
+    from slam.simulation.town import World
 
 log = logging.getLogger(__name__)
 DIRS = ((1, 0), (0, 1), (-1, 0), (0, -1))  # east, north, west, south in grid steps

@@ -18,7 +18,7 @@ from slam.simulation.mesh import (BUILDING, CAR, FENCE, PARKING, POLE, ROAD, SID
                                   VEGETATION, Mesh)
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
 
 log = logging.getLogger(__name__)
 # Reflectivity per class (0..1) so that intensity carries a little semantic signal, as in real scans.

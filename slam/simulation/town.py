@@ -1,15 +1,16 @@
 """What stands on the ground: buildings and yards on the lots, street furniture, trees and parked-car slots."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from slam.simulation.ground import StreetGrid, Terrain, street_dist
-from slam.simulation.mesh import BUILDING, FENCE, POLE, SIGN, TRUNK, VEGETATION, MeshBuilder
+from slam.simulation.mesh import BUILDING, CAR, FENCE, POLE, SIGN, TRUNK, VEGETATION, Mesh, MeshBuilder, car_mesh
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
 
 
 class HeightField(Protocol):
@@ -211,3 +212,18 @@ def add_margin_trees(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimP
         inside = grid.xs[0] < x < grid.xs[-1] and grid.ys[0] < y < grid.ys[-1]
         if not inside and min(street_dist(x, grid.xs), street_dist(y, grid.ys)) > keep_off:
             add_tree(b, terrain, rng, x, y)
+
+
+@dataclass
+class World:
+    """The static town mesh plus parked-car slots (S,6): x, y, z, yaw, length, width (m, rad)."""
+
+    grid: StreetGrid
+    terrain: Terrain
+    static: Mesh
+    car_slots: np.ndarray
+
+    def cars(self, present: np.ndarray) -> Mesh:
+        """Mesh of the slots where present (S,) bool is set; instance id = slot index + 1."""
+        k = np.flatnonzero(present)
+        return car_mesh(self.car_slots[k], CAR, k + 1)

@@ -8,34 +8,18 @@ The parts are built in ground.py (streets, terrain), town.py (lots, furniture) a
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from slam.simulation.ground import StreetGrid, Terrain, add_ground
-from slam.simulation.mesh import CAR, Mesh, MeshBuilder, car_mesh
-from slam.simulation.town import add_buildings, add_street_furniture
+from slam.simulation.mesh import MeshBuilder
+from slam.simulation.town import World, add_buildings, add_street_furniture
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class World:
-    """The static town mesh plus parked-car slots (S,6): x, y, z, yaw, length, width (m, rad)."""
-
-    grid: StreetGrid
-    terrain: Terrain
-    static: Mesh
-    car_slots: np.ndarray
-
-    def cars(self, present: np.ndarray) -> Mesh:
-        """Mesh of the slots where present (S,) bool is set; instance id = slot index + 1."""
-        k = np.flatnonzero(present)
-        return car_mesh(self.car_slots[k], CAR, k + 1)
 
 
 def build_world(params: SimParams, seed: int) -> World:

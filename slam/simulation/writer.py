@@ -20,7 +20,7 @@ import numpy as np
 from slam import geometry
 
 if TYPE_CHECKING:
-    from slam.simulation import SimParams
+    from slam.simulation.params import SimParams
     from slam.simulation.sensor import Scan
 
 log = logging.getLogger(__name__)

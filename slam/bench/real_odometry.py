@@ -1,0 +1,107 @@
+"""Real LiDAR odometry drift, removed by loop closure: synthetic scans along KITTI ground truth,
+fed with the real A-LOAM odometry of the same drive.
+
+    python -m slam.bench.real_odometry [--sequences 00,05,08] [--output results/real_odometry]
+
+For each sequence: a world is laid along the KITTI ground truth (`pse-slam simulate --along`) and
+scanned there, so the SCANS ARE SYNTHETIC; the odometry is the real A-LOAM estimate of that drive
+(../shared/data/real/kitti_poses/estimated/longruidong_myloam), so the DRIFT IS REAL. SLAM runs
+with `--odometry` (index-matched, camera frame converted with the sequence's Tr), and the result
+is scored against two ground truths: the KITTI file, and the poses the scans were cast from (the
+same but with z put on the synthetic ground, since KITTI's ground truth disagrees with itself in
+z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (> 1 m or > 5 deg)
+are counted against the cast poses: the scans' own truth. Each sequence resumes from what it
+wrote (the scans, then the run, then the scores).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+REAL = KITTI_POSES
+
+
+def _progress(desc: str):
+    bar = tqdm(desc=desc, unit="scan", dynamic_ncols=True)
+
+    def update(done: int, total: int) -> None:
+        bar.total, bar.n = total, done
+        bar.refresh()
+
+    return bar, update
+
+
+def run_one(seq: str, out: Path, real: Path, config) -> dict:
+    from slam import geometry
+    from slam.datasets import get_dataset
+    from slam.odometry.external import load_odometry
+    from slam.datasets.poses_io import read_kitti_poses
+    from slam.evaluation.trajectory import evaluate_trajectories
+    from slam.evaluation.loops import accepted_loop_errors, count_wrong_loops
+    from slam.runner import run_sequence
+    from slam.simulation.along import read_tr, simulate_along
+
+    gt_file, odo_file = real / f"{seq}.txt", real / "estimated" / "longruidong_myloam" / f"{seq}.txt"
+    tr = read_tr(real / "calib_Tr_velo_to_cam.txt", seq)
+    world = out / f"world_{seq}"
+    bar, update = _progress(f"scans {seq}")
+    simulate_along(world, read_kitti_poses(gt_file), tr, seed=int(seq), progress=update)
+    bar.close()
+    dataset = get_dataset("kitti", world, sequence="00")
+    results = out / f"slam_{seq}"
+    if not (results / "metrics.json").is_file():
+        odometry = load_odometry(odo_file, len(dataset), dataset.stamps(), match="index", to_sensor=dataset.from_gt_frame)
+        run_sequence(dataset, config, results, odometry=odometry)
+    est = dataset.from_gt_frame(read_kitti_poses(results / "poses_kitti.txt"))
+    odo = dataset.from_gt_frame(read_kitti_poses(results / "odometry_kitti.txt"))
+    loops = np.genfromtxt(results / "loops.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    loops = np.atleast_1d(loops)
+    accepted = [(int(r["query"]), int(r["match"]), geometry.from_xyz_quat(np.array([r[k] for k in "x y z qx qy qz qw".split()])))
+                for r in loops if int(r["accepted"])]
+    row = {"sequence": seq, "scans": len(dataset), "loops_verified": len(loops), "loops_accepted": len(accepted)}
+    for name, gt in (("kitti_gt", dataset.gt_poses),
+                     ("cast_poses", dataset.from_gt_frame(read_kitti_poses(world / "poses" / "00_render.txt")))):
+        traj = evaluate_trajectories(gt, est, odometry=odo)
+        errors = accepted_loop_errors(accepted, gt)
+        row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
+                     "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
+                     "wrong_loops": count_wrong_loops(errors),
+                     "max_loop_error_m": max((e[0] for e in errors), default=None),
+                     "max_loop_error_deg": max((e[1] for e in errors), default=None)}
+    (results / "real_odometry.json").write_text(json.dumps(row, indent=2, default=float))
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sequences", default="00,05,08")
+    parser.add_argument("--output", type=Path, default=Path("results/real_odometry"))
+    parser.add_argument("--real", type=Path, default=REAL, help="the kitti_poses folder of the real data")
+    parser.add_argument("--config", type=Path, default=None)
+    args = parser.parse_args()
+    if not (args.real / "estimated" / "longruidong_myloam").is_dir():
+        print(f"skipped: {args.real} has no A-LOAM estimates (the real data is not on this machine)")
+        return 0
+    from slam.config import load_config
+
+    config = load_config(args.config)
+    rows = [run_one(seq.strip(), args.output, args.real, config) for seq in args.sequences.split(",")]
+    print("| seq | scans | loops acc/verified | ATE A-LOAM (m) | ATE after (m) | after/before | wrong loops | "
+          "vs cast poses: ATE before / after (m), wrong |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        k, c = r["kitti_gt"], r["cast_poses"]
+        print(f"| {r['sequence']} | {r['scans']} | {r['loops_accepted']}/{r['loops_verified']} | {k['ate_odometry_m']:.3f} | "
+              f"{k['ate_after_m']:.3f} | {k['ratio']:.2f} | {k['wrong_loops']} | "
+              f"{c['ate_odometry_m']:.3f} / {c['ate_after_m']:.3f}, {c['wrong_loops']} |")
+    (args.output / "summary.json").write_text(json.dumps(rows, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""metrics.json of a run: trajectory error before/after, loop quality, timing, counts."""
+from __future__ import annotations
+
+import numpy as np
+
+from slam.datasets.base import Dataset
+from slam.evaluation.trajectory import evaluate_trajectories
+from slam.evaluation.loops import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
+                               loop_precision_recall, revisit_coverage)
+
+LOOP_PROTOCOL = ("retrieval: top-1 of each keyframe query over keyframes older than the exclusion "
+                 "window; true within 3 m of ground truth, false beyond 20 m, threshold swept on the "
+                 "descriptor distance; a wrong loop is an accepted loop off ground truth by > 1 m or > 5 deg")
+
+
+def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarray,
+                skipped: int, wall_s: float) -> dict:
+    """Everything measurable about a finished run (`pipeline`: the SlamPipeline that made it);
+    trajectory/loop metrics only with ground truth."""
+    n = len(poses)
+    accepted = [r for r in pipeline.loops if r.result.accepted and not r.in_map]
+    metrics: dict = {
+        "num_scans": n, "num_keyframes": len(pipeline.keyframes), "skipped_scans": skipped,
+        "loops": {"verified": len(pipeline.loops), "accepted": len(accepted),
+                  "rejected": len(pipeline.loops) - len(accepted)},
+        "timing": pipeline.timer.summary(), "wall_s": wall_s, "fps": n / wall_s if wall_s > 0 else None,
+    }
+    if pipeline.loop_closer is not None:
+        metrics["loops"]["consistency"] = pipeline.consistency.summary()
+    gt = dataset.gt_poses
+    if gt is None or len(gt) < n:
+        return metrics
+    gt = gt[:n]
+    metrics["trajectory"] = evaluate_trajectories(gt, poses, odometry=np.stack(pipeline.odom_poses))
+    errors = accepted_loop_errors([(r.query_scan, r.match_scan, r.result.T_match_query) for r in accepted], gt)
+    metrics["loops"]["wrong"] = count_wrong_loops(errors)
+    metrics["loops"]["max_error_m"] = max((e[0] for e in errors), default=None)
+    metrics["loops"]["max_error_deg"] = max((e[1] for e in errors), default=None)
+    if pipeline.loop_closer is not None:
+        metrics["loops"]["skipped_implausible"] = pipeline.loop_closer.implausible
+        metrics["loops"]["retrieval"] = _retrieval_pr(pipeline, gt)
+        lc = pipeline.config.loop_closure
+        gap = max(lc.exclusion_seconds * pipeline.config.data.scan_rate_hz, 1)
+        own = [k.scan for k in pipeline.keyframes]
+        if own:
+            metrics["loops"]["revisits"] = revisit_coverage(own, gt, [r.query_scan for r in accepted], int(gap))
+    metrics["loops"]["protocol"] = LOOP_PROTOCOL
+    return metrics
+
+
+def _retrieval_pr(pipeline: SlamPipeline, gt: np.ndarray) -> dict:
+    kf_scans = np.array([k.scan for k in pipeline.keyframes])
+    records = [QueryRecord(q.query_scan, q.match_scan, q.distance,
+                           has_eligible_positive(q.query_scan, kf_scans[kf_scans <= q.eligible_upto_scan], gt))
+               for q in pipeline.loop_closer.queries]
+    return loop_precision_recall(records, gt).summary()

@@ -1,0 +1,123 @@
+"""Training data for PSE-Match: cached place worlds (synthetic) and KITTI-layout sequences as place sets.
+
+Synthetic worlds: `world_cache` writes every local map of a `PlaceWorld` (points in cm + labels)
+once per seed; `place_set` projects them with a segmenter and keeps the grids next to the cache,
+so a second run (or another segmenter) never ray-casts again.
+Sequences: `sequence_place_set` builds keyframe local maps (every `spacing_m` of travel, +-window/2
+of scans around each) from a KITTI-layout sequence with ground-truth poses; revisits are positives.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from loopclosure.training.data import PlaceSet, project_maps
+from slam.errors import DataError
+
+log = logging.getLogger(__name__)
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class WorldRecipe:
+    """How the place worlds of a training run are made (part of the cache file name)."""
+
+    spacing_m: float = 4.0
+    passes: int = 3
+    azimuth_steps: int = 768
+    scan_offsets_m: tuple[float, ...] = (-8.0, -4.0, 0.0, 4.0, 8.0)
+    sim_overrides: dict = field(default_factory=dict)
+
+    def tag(self) -> str:
+        import hashlib
+        import json
+
+        blob = json.dumps([self.spacing_m, self.passes, self.azimuth_steps, list(self.scan_offsets_m),
+                           sorted(self.sim_overrides.items())])
+        return hashlib.sha1(blob.encode()).hexdigest()[:8]
+
+
+TINY_RECIPE = WorldRecipe(spacing_m=6.0, passes=2, azimuth_steps=256, scan_offsets_m=(0.0,),
+                          sim_overrides={"blocks_x": 2, "blocks_y": 2, "num_scans": 120, "margin_trees": 20})
+
+
+def world_cache(cache_dir: Path, seed: int, recipe: WorldRecipe, progress: Progress | None = None) -> Path:
+    """The cache file of world `seed` (written now if missing)."""
+    from slam.simulation.params import SimParams
+    from slam.simulation.places import write_place_cache
+
+    path = Path(cache_dir) / f"world_{seed}_{recipe.tag()}.npz"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_place_cache(path, seed, spacing_m=recipe.spacing_m, passes=recipe.passes,
+                          params=SimParams(**recipe.sim_overrides), azimuth_steps=recipe.azimuth_steps,
+                          scan_offsets_m=recipe.scan_offsets_m,
+                          progress=None if progress is None else (lambda d, n: progress(f"world {seed}", d, n)))
+    return path
+
+
+def place_set(cache: Path, segmenter: str, grid: int, max_range: float, zoom: float,
+              progress: Progress | None = None) -> PlaceSet:
+    """Grids of a world cache under `segmenter` (computed once, stored beside the cache)."""
+    from loopclosure.semantics.base import get_segmenter
+    from slam.simulation.places import read_place_cache
+
+    cache = Path(cache)
+    grids_path = cache.with_name(f"{cache.stem}.{segmenter}.n{grid}.z{zoom:g}.r{max_range:g}.npy")
+    try:
+        maps, xy, _, pass_id, place_id = read_place_cache(cache)
+    except (OSError, KeyError, ValueError) as e:
+        raise DataError(cache, f"not a readable place cache ({e}); delete it to rebuild it") from e
+    if grids_path.exists():
+        grids = np.load(grids_path)
+    else:
+        seg = get_segmenter(segmenter)
+        grids = project_maps(maps, seg, grid, max_range, zoom,
+                             None if progress is None else (lambda d, n: progress(f"project {cache.stem}", d, n)))
+        tmp = grids_path.with_name(grids_path.name + ".part.npy")
+        np.save(tmp, grids)
+        tmp.replace(grids_path)
+    return PlaceSet(f"{cache.stem}:{segmenter}", grids, xy, pass_id, place_id)
+
+
+def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range: float, zoom: float,
+                       spacing_m: float = 3.0, window_m: float = 20.0, voxel_size: float = 0.3,
+                       map_range: float = 60.0, progress: Progress | None = None) -> PlaceSet:
+    """Keyframe local maps of a KITTI-layout sequence with ground truth (poses/NN.txt or poses.txt)."""
+    from loopclosure.semantics.base import get_segmenter
+    from slam import geometry
+    from loopclosure.projection import spherical_projection
+    from slam.datasets.kitti import KittiDataset
+
+    seq = KittiDataset(Path(sequence_dir))
+    gt = seq.gt_poses
+    if gt is None:
+        raise DataError(Path(sequence_dir), "no ground-truth poses: training needs them for positives")
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
+    keys = np.searchsorted(travelled, np.arange(0.0, travelled[-1], spacing_m))
+    seg = get_segmenter(segmenter)
+    has_labels = seq.labels_dir.is_dir()
+    grids, xy = [], []
+    for n_done, k in enumerate(keys):
+        near = np.flatnonzero(np.abs(travelled - travelled[k]) <= window_m / 2)[:: 2]
+        T_inv = geometry.inv(gt[k])
+        pts, lab = [], []
+        for j in near:
+            frame = seq[j]
+            pts.append(geometry.transform_points(T_inv @ gt[j], frame.points.astype(np.float64)))
+            lab.append(frame.labels if frame.labels is not None else np.zeros(len(frame.points), np.uint32))
+        p, l = np.concatenate(pts), np.concatenate(lab)
+        keep = np.einsum("ij,ij->i", p, p) < map_range**2
+        p, l, _ = geometry.voxel_downsample(p[keep], voxel_size, l[keep])
+        attributes = seg.segment(p, l if has_labels else None)
+        grids.append(spherical_projection(p, attributes, n=grid, max_range=max_range, zoom=zoom).astype(np.float16))
+        xy.append(gt[k][:2, 3])
+        if progress is not None:
+            progress(f"sequence {Path(sequence_dir).name}", n_done + 1, len(keys))
+    m = len(grids)
+    return PlaceSet(str(sequence_dir), np.stack(grids), np.array(xy, np.float32), np.zeros(m, np.int16),
+                    np.arange(m, dtype=np.int32))
