@@ -16,11 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slam import geometry
-from slam.backend import LoopClosureBackend
-from slam.datasets import get_dataset
-from slam.evaluation.trajectory import ate
-from slam.simulation import simulate
+from slam import LoopClosureBackend, ate, geometry, get_dataset, simulate
 
 
 def drifting_odometry(gt: np.ndarray, yaw_bias_deg_per_m: float = 0.005, scale: float = 1.01) -> np.ndarray:

@@ -10,10 +10,7 @@ import sys
 
 import numpy as np
 
-from slam.config import load_config
-from slam.datasets import get_dataset
-from slam.odometry.deskew import resolve_azimuth_times
-from slam.pipeline import SlamPipeline
+from slam import SlamPipeline, get_dataset, load_config, resolve_azimuth_times
 
 
 def main(root: str, sequence: str, max_scans: int | None = None) -> None:

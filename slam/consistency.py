@@ -1,4 +1,5 @@
-"""Loop consistency before a verified loop shapes the map, on top of the robust kernel.
+"""Loop admission: which verified loops enter the pose graph, and leave it. This module alone
+adds and removes loop factors (`offer`, `group_check`, `reinsert`, `force`), on top of the robust kernel.
 
 Two checks (config section `consistency`):
 1. Mahalanobis gate: the loop's measured relative pose must agree with the graph's current
@@ -32,7 +33,8 @@ GROUP_REASON = "disagrees with the other loops (GNC)"
 
 
 class LoopConsistency:
-    """Decides which verified loops enter the graph; keeps every loop it was offered."""
+    """Decides which verified loops enter the graph, puts them in and takes them out; keeps every
+    loop it was offered (a loop is in the graph while its `handle` is set)."""
 
     def __init__(self, config: ConsistencyConfig):
         self.config = config
@@ -49,8 +51,26 @@ class LoopConsistency:
         """The loop's covariance in the checks: ICP's plus the aliasing floor."""
         return np.linalg.inv(rec.result.information) + self.floor
 
+    def offer(self, graph: PoseGraph, rec: LoopRecord) -> bool:
+        """A verified loop in the graph's frame: into the graph if it passes the gate. True if it went in."""
+        if not self.admit(graph, rec):
+            return False
+        _insert(graph, rec)
+        return True
+
+    def reinsert(self, graph: PoseGraph) -> None:
+        """Into a rebuilt `graph` (a run aligned to a saved map), every offered loop that was in the old one."""
+        for rec in self.offered:
+            if rec.handle is not None:
+                _insert(graph, rec)
+
+    def force(self, graph: PoseGraph, rec: LoopRecord) -> None:
+        """Into the graph without the gate (the loops that aligned a run to a saved map); the group check sees it."""
+        self.offered.append(rec)
+        _insert(graph, rec)
+
     def admit(self, graph: PoseGraph, rec: LoopRecord) -> bool:
-        """Record the offered loop; True if it passes the gate (or the gate is off)."""
+        """Record the offered loop; True if it passes the gate (or the gate is off). Does not touch the graph."""
         self.offered.append(rec)
         self._new_since_group += 1
         if not rec.injected:
@@ -71,8 +91,9 @@ class LoopConsistency:
         return (self.config.group_check != "none" and self._new_since_group > 0
                 and self._keyframes_since_group >= self.config.group_every_keyframes)
 
-    def group_check(self, graph: PoseGraph, insert, remove) -> None:
-        """GNC over every offered loop; insert(rec) / remove(rec) change the graph as it decides."""
+    def group_check(self, graph: PoseGraph) -> None:
+        """GNC over every offered loop; loops it calls inliers go in (unless the gate found them
+        far off), outliers come out."""
         self._keyframes_since_group = self._new_since_group = 0
         if self.config.group_check == "none" or not self.offered:
             return
@@ -81,12 +102,13 @@ class LoopConsistency:
         for rec, w in zip(self.offered, weights):
             inlier = w >= 0.5
             if inlier and rec.handle is None and (rec.chi2 or 0.0) <= self.config.readmit_factor * self.threshold:
-                insert(rec)
+                _insert(graph, rec)
                 rec.result.accepted = True
                 rec.result.reason = ("injected, " if rec.injected else "") + "accepted by the group check (GNC)"
                 self.readmitted += 1
             elif not inlier and rec.handle is not None:
-                remove(rec)
+                graph.remove_loop(rec.handle)
+                rec.handle = None
                 _reject(rec, GROUP_REASON)
                 self.group_rejected += 1
 
@@ -131,3 +153,7 @@ class LoopConsistency:
 def _reject(rec: LoopRecord, reason: str) -> None:
     rec.result.accepted = False
     rec.result.reason = ("injected, " if rec.injected else "") + reason
+
+
+def _insert(graph: PoseGraph, rec: LoopRecord) -> None:
+    rec.handle = graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)

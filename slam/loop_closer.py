@@ -27,7 +27,8 @@ def descriptor_params(config: LoopClosureConfig) -> dict:
 class LoopCloser:
     """Keeps one description per keyframe; proposes and verifies loops for each new keyframe."""
 
-    def __init__(self, loop: LoopClosureConfig, verification: VerificationConfig, timer: StageTimer):
+    def __init__(self, loop: LoopClosureConfig, verification: VerificationConfig, timer: StageTimer, verifier=None):
+        """verifier: verifies candidates (`Verifier.verify`); default the one `verification` describes."""
         self.config = loop
         self.descriptor = get_descriptor(loop.descriptor, **descriptor_params(loop))
         self.max_distance = (loop.max_descriptor_distance if loop.max_descriptor_distance is not None
@@ -35,13 +36,12 @@ class LoopCloser:
         self.index = DescriptorIndex(self.descriptor, num_candidates=loop.num_candidates,
                                      exclusion_keyframes=loop.exclusion_keyframes,
                                      exclusion_seconds=loop.exclusion_seconds)
-        self.verifier = get_verifier(verification)
+        self.verifier = verifier if verifier is not None else get_verifier(verification)
         self.timer = timer
         self.keyframes: list[Keyframe] = []  # position = keyframe id (a saved map's come first)
         self.queries: list[RetrievalRecord] = []
         self.first_id = 0  # ids below are a saved map's keyframes
         self.implausible = 0  # candidates skipped: farther in the graph than the odometry can drift
-        self.stored = None  # slam.results.resume.ResumeState: ICP results of a resumed run, used instead of ICP
         self.last_loop: LoopRecord | None = None  # the latest accepted loop within this run (chain_guess)
 
     def add_map(self, session) -> None:
@@ -132,13 +132,9 @@ class LoopCloser:
                 # the odometry, where one loop's error along a weak direction (a corridor) would
                 # carry over into the next loops unchanged
                 chained = T_guess
-        result = None
-        if self.stored is not None and match.id >= self.first_id:
-            result = self.stored.result(kf.scan, match.scan)
-        if result is None:
-            with self.timer("verification"):
-                result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw, chained),
-                                              keys=(kf.id, match.id))
+        with self.timer("verification"):
+            result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw, chained),
+                                          keys=(kf.id, match.id))
         logger.debug("loop %d->%d d=%.3f: %s", kf.id, match.id, cand.distance, result.reason)
         return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result,
                           in_map=match.id < self.first_id)

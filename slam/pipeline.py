@@ -29,6 +29,8 @@ class ScanResult:
 
     index: int
     T_odom: np.ndarray
+    points: np.ndarray = field(repr=False)  # the scan as the local map took it (sensor frame, deskewed)
+    sigma: float  # the odometry uncertainty (m) the local map took with it (NaN: unknown)
     keyframe: Keyframe | None = None
     loops: list[LoopRecord] = field(default_factory=list)
 
@@ -43,12 +45,14 @@ class SlamPipeline:
     """
 
     def __init__(self, config: SlamConfig, azimuth_times: bool = False, session: Session | None = None,
-                 background_odometry: bool = False):
+                 background_odometry: bool = False, verifier=None):
         """azimuth_times: derive per-point times from azimuth for frames without them (see
         `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset.
         session: a saved map to close loops into; it stays fixed, this run is joined to it.
         background_odometry: run the odometry in a worker process (slam.odometry.worker), so that
-        `submit_scan` can go ahead of `complete_scan`; call `close` at the end."""
+        `submit_scan` can go ahead of `complete_scan`; call `close` at the end.
+        verifier: what verifies loop candidates (`verification.verifier.Verifier.verify`); default
+        the one `config.verification` describes."""
         self.config = config
         self.azimuth_times = azimuth_times
         self.background_odometry = background_odometry
@@ -61,7 +65,7 @@ class SlamPipeline:
         self.aligned = session is None
         self.alignment: np.ndarray | None = None  # T_map_odometry once aligned to a session
         self.graph = self._new_graph(anchor_first=True)
-        self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer)
+        self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer, verifier)
                             if config.loop_closure.enabled else None)
         if session is not None and self.loop_closer is not None:
             self.loop_closer.add_map(session)
@@ -78,8 +82,6 @@ class SlamPipeline:
         self._step_cov = np.zeros((6, 6))  # summed step covariance since the last keyframe
         self._cov_complete = True
         self._jumped = False
-        self.last_points: np.ndarray | None = None  # the last process_pose / replay_scan scan, deskewed
-        self.last_sigma = float("nan")  # the odometry uncertainty given to the local map for the last scan
 
     @property
     def odometry(self):
@@ -126,40 +128,34 @@ class SlamPipeline:
         return self._add(index, stamp, odom.T_world_scan, odom.points, labels, odom.sigma, reduced=odom.kept is not None)
 
     def process_pose(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray,
-                     covariance: np.ndarray | None = None, jump: bool = False) -> ScanResult:
+                     covariance: np.ndarray | None = None, jump: bool = False, motion: np.ndarray | None = None,
+                     sigma: float | None = None) -> ScanResult:
         """Add one scan at a pose from an external odometry: T_odom (4,4) is T_odom_sensor, the
         LiDAR in the odometry's world frame, at mid-sweep (as KITTI's ground truth). With per-point
         times (or azimuth times, see __init__) and `data.deskew`, the sweep is motion-compensated
-        to its middle with the motion from the previous pose (constant velocity). covariance: (6,6) of the step from the previous scan to this one, rotation (rad)
-        first, then translation (m); summed between keyframes into the edge's noise when
-        `odometry.external.use_covariance`. jump: the step into this scan is not to be trusted
-        (the edge across it gets sigmas times `jump_sigma_scale`, so loops can correct it)."""
+        to its middle with `motion`, the (4,4) sensor motion over the sweep (default: the step from
+        the previous pose, constant velocity). covariance: (6,6) of the step from the previous scan
+        to this one, rotation (rad) first, then translation (m); summed between keyframes into the
+        edge's noise when `odometry.external.use_covariance`. jump: the step into this scan is not
+        to be trusted (the edge across it gets sigmas times `jump_sigma_scale`, so loops can correct
+        it). sigma: the odometry uncertainty (m) the local map weighs the scan with (default: from
+        the covariance, else `odometry.external.sigma_m`)."""
         ext = self.config.odometry.external
         if covariance is not None and ext.use_covariance:
             cov = np.asarray(covariance, dtype=float).reshape(6, 6)
             self._step_cov += cov
-            sigma = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
+            stated = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         else:
             self._cov_complete = False
-            sigma = ext.sigma_m
+            stated = ext.sigma_m
+        sigma = stated if sigma is None or not np.isfinite(sigma) else float(sigma)
         self._jumped |= bool(jump)
         T_odom = np.asarray(T_odom, dtype=float)
         points, times = frame.points, self._sweep_times(frame)
-        if self.odom_poses:
-            points = self._deskew(points, times, geometry.inv(self.odom_poses[-1]) @ T_odom)
-        self.last_points = points
-        return self._add(index, stamp, T_odom, points, frame.labels, sigma)
-
-    def replay_scan(self, index: int, frame: Frame, stamp: float, T_odom: np.ndarray, sigma: float) -> ScanResult:
-        """`process_scan` for a scan KISS-ICP already registered at T_odom (a resumed run): the
-        sweep is deskewed as KISS-ICP did (with the previous step's motion) and the local map gets
-        KISS-ICP's threshold `sigma` (NaN: unknown, the external-odometry default)."""
-        T_odom = np.asarray(T_odom, dtype=float)
-        points, times = frame.points, self._sweep_times(frame)
-        delta = geometry.inv(self.odom_poses[-2]) @ self.odom_poses[-1] if len(self.odom_poses) > 1 else np.eye(4)
-        points = self._deskew(points, times, delta)
-        self.last_points = points
-        sigma = self.config.odometry.external.sigma_m if not np.isfinite(sigma) else float(sigma)
+        if motion is None and self.odom_poses:
+            motion = geometry.inv(self.odom_poses[-1]) @ T_odom
+        if motion is not None:
+            points = self._deskew(points, times, motion)
         return self._add(index, stamp, T_odom, points, frame.labels, sigma)
 
     def _deskew(self, points: np.ndarray, times: np.ndarray | None, delta: np.ndarray) -> np.ndarray:
@@ -171,17 +167,16 @@ class SlamPipeline:
             return to_mid_sweep(points, times, delta)
 
     def continue_odometry(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        """Go on with KISS-ICP after scans fed with `process_pose` (a resumed run): scans are the
-        last few (points deskewed, T_odom) to start its local map from."""
+        """Go on with our odometry after scans fed with `process_pose` (a resumed run): scans are
+        the last few (points deskewed, T_odom) to start its local map from."""
         self.odometry.prime(scans)
 
     def _add(self, index: int, stamp: float, T_odom: np.ndarray, points: np.ndarray,
              labels: np.ndarray | None, sigma: float, reduced: bool = False) -> ScanResult:
         """reduced: `points` already are the local map's subset of the scan (the odometry made it)."""
-        self.last_sigma = sigma
         with self.timer("local_map"):
             self.local_map.add_scan(T_odom, points, labels, sigma, reduced=reduced)
-        result = ScanResult(index, T_odom)
+        result = ScanResult(index, T_odom, points, sigma)
         if self.selector.is_keyframe(T_odom):
             self.selector.accept(T_odom)
             result.keyframe = self._new_keyframe(index, stamp, T_odom)
@@ -199,7 +194,7 @@ class SlamPipeline:
             records.extend(self._finish_keyframe(*self._pending.pop(0)))
         if self.loop_closer is not None:
             with self.timer("consistency"):
-                self.consistency.group_check(self.graph, self._insert, self._remove)
+                self.consistency.group_check(self.graph)
             self.graph.optimize()
         return records
 
@@ -261,6 +256,10 @@ class SlamPipeline:
             return self.session.T_map[keyframe_id]
         return self.graph.pose(keyframe_id)
 
+    def keyframe_scan(self, keyframe_id: int) -> int | None:
+        """The scan index of one of this run's keyframes; None for a saved map's."""
+        return None if keyframe_id < self.first_id else self.keyframes[keyframe_id - self.first_id].scan
+
     def _same_frame(self, keyframe_id: int) -> bool:
         """Whether pose(keyframe_id) is in the same frame as this run's poses (for ICP guesses)."""
         return self.aligned or keyframe_id >= self.first_id
@@ -289,7 +288,7 @@ class SlamPipeline:
             self.graph.optimize()
         if self.loop_closer is not None and self.consistency.keyframe_done():
             with self.timer("consistency"):
-                self.consistency.group_check(self.graph, self._insert, self._remove)
+                self.consistency.group_check(self.graph)
         self.loops.extend(records)
         return records
 
@@ -297,15 +296,7 @@ class SlamPipeline:
         """A verified loop in the graph's frame: into the graph if the consistency gate passes it."""
         if rec.in_map and rec.match not in self.graph:
             self.graph.add_fixed(rec.match, self.session.T_map[rec.match])
-        if self.consistency.admit(self.graph, rec):
-            self._insert(rec)
-
-    def _insert(self, rec: LoopRecord) -> None:
-        rec.handle = self.graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
-
-    def _remove(self, rec: LoopRecord) -> None:
-        self.graph.remove_loop(rec.handle)
-        rec.handle = None
+        self.consistency.offer(self.graph, rec)
 
     def _try_align(self) -> None:
         """Place this run in the session's map once `session.alignment_loops` accepted loops into
@@ -329,15 +320,12 @@ class SlamPipeline:
             self.graph.add_keyframe(k.id, A @ current[k.id])
         for i, j, T, info in self._edges:
             self.graph.add_odometry(i, j, T, info)
-        for rec in self.consistency.offered:  # loops within this run that are in the graph
-            if rec.handle is not None:
-                self._insert(rec)
+        self.consistency.reinsert(self.graph)  # loops within this run that were in the old graph
         for j in best:  # they define the alignment: in without the gate, but the group check sees them
             rec = self._unaligned[j]
             if rec.match not in self.graph:
                 self.graph.add_fixed(rec.match, self.session.T_map[rec.match])
-            self.consistency.offered.append(rec)
-            self._insert(rec)
+            self.consistency.force(self.graph, rec)
         for j, rec in enumerate(self._unaligned):
             if j not in best:  # verified, but contradicted by the loops that placed the run
                 rec.result.accepted, rec.result.reason = False, "disagrees with the map alignment"

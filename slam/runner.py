@@ -18,10 +18,11 @@ from slam.results.writer import ResultsWriter, results_dir
 from slam.odometry.deskew import resolve_azimuth_times
 from slam.pipeline import SlamPipeline
 from slam.results.metrics import run_metrics
-from slam.results.resume import load_resume
+from slam.results.resume import ReplayVerifier, load_resume
 from slam.session import Session, build_session, check_compatible, save_session
 from slam.timing import peak_memory_mb
 from slam.viewer.base import NullViewer, Viewer, get_viewer
+from verification.verifier import get_verifier
 
 logger = logging.getLogger(__name__)
 
@@ -53,6 +54,35 @@ def _anchored(odometry):
     return geometry.inv(odometry.poses[valid[0]]) @ odometry.poses
 
 
+class InFlight:
+    """Scans handed to our odometry and not yet completed, oldest first: with background odometry
+    up to `odometry.max_ahead` wait (the worker registers them while the back-end works on older
+    ones); inline each is completed at once. The one feeding loop of the runner and the benches."""
+
+    def __init__(self, pipeline: SlamPipeline, complete):
+        """complete(item): finish the oldest queued item (its scan's odometry result is the next)."""
+        self.pipeline, self._complete = pipeline, complete
+        self.ahead = pipeline.config.odometry.max_ahead if pipeline.background_odometry else 0
+        self.pending: deque = deque()
+
+    def push(self, frame, item, submit: bool = True) -> None:
+        """Submit `frame` to our odometry (unless it is None or not `submit`), queue `item`, and
+        complete the oldest items beyond the look-ahead."""
+        if frame is not None and submit:
+            self.pipeline.submit_scan(frame)
+        self.pending.append(item)
+        while len(self.pending) > self.ahead:
+            self._complete(self.pending.popleft())
+
+    def drain(self) -> None:
+        """Complete every queued item."""
+        while self.pending:
+            self._complete(self.pending.popleft())
+
+    def clear(self) -> None:
+        self.pending.clear()
+
+
 class _Run:
     """One pass over a dataset: reads each scan, feeds the pipeline, writes what it produced."""
 
@@ -65,8 +95,8 @@ class _Run:
         self.jump_scans = set() if odometry is None else {j.scan for j in odometry.jumps}
         self.skipped = self.no_odometry = self.bad_stamps = 0
         self.last_stamp = -np.inf
-        self.recent: deque = deque(maxlen=10)  # last replayed scans of a resumed run, to prime KISS-ICP
-        self.pending: deque = deque()  # (scan, frame or None if unusable, resumed pose, sigma) not yet fed
+        self.recent: deque = deque(maxlen=10)  # last replayed scans of a resumed run, to prime our odometry
+        self.queue = InFlight(pipeline, self.complete)  # (scan, frame or None if unusable, resumed pose, sigma)
         self.completing = False
         self.source = str(getattr(dataset, "stamps_source", None) or getattr(dataset, "path", None) or dataset.name)
 
@@ -77,16 +107,11 @@ class _Run:
         submitted, and finished (`complete`) once `odometry.max_ahead` scans wait behind it, or
         at `drain`."""
         frame = self._read(i)
-        if frame is not None and T_done is None and self.odometry is None:
-            self.pipeline.submit_scan(frame)
-        self.pending.append((i, frame, T_done, sigma_done))
-        while len(self.pending) > (self.config.odometry.max_ahead if self.pipeline.background_odometry else 0):
-            self.complete()
+        self.queue.push(frame, (i, frame, T_done, sigma_done), submit=T_done is None and self.odometry is None)
 
     def drain(self) -> None:
         """Finish every scan still waiting for its odometry."""
-        while self.pending:
-            self.complete()
+        self.queue.drain()
 
     def _read(self, i: int):
         """Scan i's frame, or None (logged and counted) when its stamp or its data is unusable."""
@@ -107,10 +132,10 @@ class _Run:
         self.last_stamp = stamp
         return frame
 
-    def complete(self) -> None:
+    def complete(self, item) -> None:
         """Feed the oldest pending scan to the pipeline and write what it produced."""
         pipeline = self.pipeline
-        i, frame, T_done, sigma_done = self.pending.popleft()
+        i, frame, T_done, sigma_done = item
         self.completing = True  # stays True if interrupted half-way: the pipeline may be mid-update
         if frame is None:
             if pipeline.skip_scan(i):
@@ -120,8 +145,11 @@ class _Run:
         stamp = float(self.stamps[i])
         before = len(pipeline.odom_poses)
         if T_done is not None and self.odometry is None:
-            result = pipeline.replay_scan(i, frame, stamp, T_done, sigma_done)
-            self.recent.append((pipeline.last_points, T_done))
+            # as our odometry registered it: deskewed with the previous step's motion, its sigma
+            poses = pipeline.odom_poses
+            motion = geometry.inv(poses[-2]) @ poses[-1] if len(poses) > 1 else np.eye(4)
+            result = pipeline.process_pose(i, frame, stamp, T_done, motion=motion, sigma=sigma_done)
+            self.recent.append((result.points, T_done))
         elif self.odometry is None:
             result = pipeline.complete_scan(i, frame, stamp)
         else:
@@ -129,7 +157,7 @@ class _Run:
             result = pipeline.process_pose(i, frame, stamp, self.odom_poses[i], cov,
                                            jump=i in self.jump_scans)
         for T in pipeline.odom_poses[before:]:  # leading skipped scans get the first pose
-            self.writer.write_odometry(T, pipeline.last_sigma)
+            self.writer.write_odometry(T, result.sigma)
         self.write_loops(result.loops)
         self.viewer.on_scan(i, frame, result, pipeline)
         if result.keyframe is not None and len(pipeline.keyframes) % self.config.output.flush_every_keyframes == 0:
@@ -140,12 +168,12 @@ class _Run:
         """After Ctrl-C: finish the scans already read (KISS-ICP's worker ignores Ctrl-C), unless
         the interruption came in the middle of one (the pipeline may be half-updated)."""
         if self.completing:
-            self.pending.clear()
+            self.queue.clear()
             return
         try:
             self.drain()
         except KeyboardInterrupt:  # a second Ctrl-C: those scans are left for --resume
-            self.pending.clear()
+            self.queue.clear()
 
     def write_loops(self, records) -> None:
         """Loops within the run go to loops.csv as they come; loops into a saved map at the end."""
@@ -168,8 +196,6 @@ class _Run:
 def _replay(run: _Run, done, n: int) -> None:
     """Feed the scans an interrupted run had done, at its odometry poses and with its ICP results."""
     pipeline, writer = run.pipeline, run.writer
-    if pipeline.loop_closer is not None:
-        pipeline.loop_closer.stored = done
     writer.muted = True
     logger.info("replaying the %d scans the interrupted run had done", len(done.odometry))
     try:
@@ -178,8 +204,6 @@ def _replay(run: _Run, done, n: int) -> None:
         run.drain()
     finally:
         writer.muted = False
-    if pipeline.loop_closer is not None:
-        pipeline.loop_closer.stored = None
     if run.odometry is None and run.recent:
         pipeline.continue_odometry(list(run.recent))
     logger.info("replayed %d scans: %d keyframes, %d loops", len(done.odometry), len(pipeline.keyframes),
@@ -204,12 +228,15 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     if resume and output is None:
         raise SlamError("--resume needs the results folder of the interrupted run (-o)")
     # the pipeline first: a bad descriptor or config fails before any results folder exists
+    replay = ReplayVerifier(get_verifier(config.verification)) if resume else None
     pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session,
-                            background_odometry=config.odometry.background and odometry is None)
+                            background_odometry=config.odometry.background and odometry is None, verifier=replay)
     folder = results_dir(output, dataset.name)
     gt = dataset.gt_poses
     anchor = gt[0] if gt is not None else np.eye(4)
     done = load_resume(folder, dump_config(config), dataset.from_gt_frame, anchor) if resume else None
+    if replay is not None:
+        replay.load(done, pipeline.keyframe_scan)
     if done is None:
         (folder / "config.yaml").write_text(dump_config(config))
     writer = ResultsWriter(folder, dataset.to_gt_frame, anchor, resume=done is not None)

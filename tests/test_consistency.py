@@ -85,17 +85,11 @@ def test_group_check_removes_wrong_loops_and_readmits_gated_true_ones():
     true = [_loop(gt, q, q - 150) for q in range(170, 240, 6)]
     wrong = [_loop(gt, q, q - 150, error=g.make(g.rot_z(rng.uniform(-3, 3)), [*rng.uniform(-8, 8, 2), 0]))
              for q in range(173, 240, 12)]
-    def insert(rec):
-        rec.handle = graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
-    def remove(rec):
-        graph.remove_loop(rec.handle)
-        rec.handle = None
     # wrong loops first: the graph has no correction yet, the first ones may pass the gate
     for rec in wrong[:2] + true + wrong[2:]:
-        if cons.admit(graph, rec):
-            insert(rec)
+        cons.offer(graph, rec)
         graph.optimize()
-    cons.group_check(graph, insert, remove)
+    cons.group_check(graph)
     assert all(r.result.accepted and r.handle is not None for r in true)
     assert not any(r.result.accepted or r.handle is not None for r in wrong)
     assert any(GROUP_REASON in r.result.reason for r in wrong) or all(GATE_REASON in r.result.reason for r in wrong)

@@ -77,12 +77,6 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
         if q in by_scan and m in by_scan:
             per_query.setdefault(by_scan[q], []).append((by_scan[m], m, T, info))
 
-    def insert(rec):
-        rec.handle = graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
-
-    def remove(rec):
-        graph.remove_loop(rec.handle)
-        rec.handle = None
 
     for kf in keyframes:
         graph.add_keyframe(kf.id, graph.pose(kf.id - 1) @ geometry.inv(keyframes[kf.id - 1].T_odom) @ kf.T_odom
@@ -97,12 +91,11 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
             offered += consistency.inject(kf, keyframes[:kf.id], config.loop_closure.exclusion_keyframes, offered[0],
                                           graph.pose)
         for rec in offered:
-            if consistency.admit(graph, rec):
-                insert(rec)
+            consistency.offer(graph, rec)
         graph.optimize()
         if consistency.keyframe_done():
-            consistency.group_check(graph, insert, remove)
-    consistency.group_check(graph, insert, remove)
+            consistency.group_check(graph)
+    consistency.group_check(graph)
     est = graph.poses()
     return np.array([k.scan for k in keyframes]), np.stack([est[k.id] for k in keyframes]), consistency.summary()
 

@@ -9,7 +9,6 @@ descriptor) to the next's, which also holds the graph update that added the next
 from __future__ import annotations
 
 import time
-from collections import deque
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from slam.config import SlamConfig
 from slam.errors import BadScanError
 from slam.odometry.deskew import resolve_azimuth_times, sweep_times
 from slam.pipeline import SlamPipeline
+from slam.runner import InFlight
 from slam.timing import StageTimer, peak_memory_mb
 
 FRAME_STAGES = ("read", "odometry", "odometry_wait", "deskew", "local_map")
@@ -131,13 +131,10 @@ def stage_report(timer: FrameTimer, num_frames: int, parallel: tuple[str, ...] =
 
 
 def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: FrameTimer, progress=None) -> None:
-    """Feed scans 0..n-1 as `pse-slam run` does: read, submit to the odometry, and complete each scan
-    once `odometry.max_ahead` more are in flight (at once without background odometry)."""
-    ahead = pipeline.config.odometry.max_ahead if pipeline.background_odometry else 0
-    pending: deque = deque()
-
-    def complete() -> None:
-        j, frame = pending.popleft()
+    """Feed scans 0..n-1 as `pse-slam run` does (the runner's `InFlight` queue): read, submit to
+    the odometry, and complete each scan once `odometry.max_ahead` more are in flight."""
+    def complete(item) -> None:
+        j, frame = item
         timer.frame = j
         if frame is None:
             pipeline.skip_scan(j)
@@ -146,19 +143,16 @@ def _drive(pipeline: SlamPipeline, dataset, n: int, stamps: np.ndarray, timer: F
         if progress is not None:
             progress(j + 1, n)
 
+    queue = InFlight(pipeline, complete)
     for i in range(n):
         timer.frame = i
         try:
             with timer("read"):
                 frame = dataset[i]
-            pipeline.submit_scan(frame)
         except BadScanError:
             frame = None
-        pending.append((i, frame))
-        while len(pending) > ahead:
-            complete()
-    while pending:
-        complete()
+        queue.push(frame, (i, frame))
+    queue.drain()
 
 
 def odometry_baseline(dataset, config: SlamConfig, num_scans: int | None = None, progress=None

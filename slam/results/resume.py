@@ -40,6 +40,30 @@ class ResumeState:
         return None if found is None else copy.deepcopy(found)
 
 
+class ReplayVerifier:
+    """Verifies loop candidates as `verifier` does, except the pairs an interrupted run already
+    verified once `load` has given it that run's results: those get its ICP result again (no ICP),
+    so the replay rebuilds the same graph. A resumed run's SlamPipeline takes it as its verifier."""
+
+    def __init__(self, verifier):
+        self.verifier = verifier
+        self._state: ResumeState | None = None
+        self._scan_of = None
+
+    def load(self, state: ResumeState, scan_of) -> None:
+        """state: what the interrupted run verified; scan_of(keyframe id) -> its scan index, or None
+        for a saved map's keyframe (its scan indices are another run's)."""
+        self._state, self._scan_of = state, scan_of
+
+    def verify(self, query_map, match_map, guesses, keys=None, keep_best=None) -> VerificationResult:
+        if self._state is not None and keys is not None:
+            scans = [self._scan_of(k) for k in keys]
+            found = None if None in scans else self._state.result(*scans)
+            if found is not None:
+                return found
+        return self.verifier.verify(query_map, match_map, guesses, keys=keys, keep_best=keep_best)
+
+
 def load_resume(folder: Path, config_text: str, from_gt_frame, anchor: np.ndarray) -> ResumeState:
     """Read an interrupted run's folder. config_text: this run's config as YAML, which must be
     the one the folder was made with. from_gt_frame, anchor: as the runner writes (rows are
