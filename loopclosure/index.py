@@ -38,14 +38,15 @@ class DescriptorIndex:
     rebuild_every: eligible keys enter the faiss index once this many are waiting (brute force
         over them until then); unused by the numpy backend.
     backend: "faiss", "numpy" (brute force), or "auto" (faiss when it can be imported).
+    num_candidates and the exclusion window have no default: the config (LoopClosureConfig) sets them.
     """
 
     def __init__(
         self,
         descriptor: Descriptor,
-        num_candidates: int = 10,
-        exclusion_keyframes: int = 50,
-        exclusion_seconds: float = 30.0,
+        num_candidates: int,
+        exclusion_keyframes: int,
+        exclusion_seconds: float,
         max_distance: float | None = None,
         rebuild_every: int = 100,
         backend: str = "auto",

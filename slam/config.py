@@ -47,7 +47,8 @@ class ExternalOdometryConfig(Section):
 class OdometryConfig(Section):
     kind: Literal["vgicp", "kiss-icp"] = Field(
         "vgicp", description="vgicp: KISS-ICP's pipeline (deskew, constant-velocity prediction, adaptive threshold) "
-        "with small_gicp's VGICP registration on a Gaussian voxel map, ~3x faster; kiss-icp: KISS-ICP as published")
+        "with small_gicp's VGICP registration on a Gaussian voxel map (one voxel per point, not a 27-voxel search); "
+        "kiss-icp: KISS-ICP as published")
     voxel_size: float | None = Field(None, description="map voxel (m), also vgicp's source downsampling; "
                                      "default max_range/100")
     max_points_per_voxel: int = Field(20, description="kiss-icp: points kept per map voxel")
@@ -181,7 +182,7 @@ class VerificationConfig(Section):
     registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "GICP"
     coarse_registration_type: Literal["GICP", "VGICP", "PLANE_ICP", "ICP"] = "PLANE_ICP"
     num_threads: int = Field(2, ge=1, description="small_gicp threads: the odometry worker leaves time on the "
-                             "other core (full demo: 7.21 scans/s against 6.40 with 1)")
+                             "other core, and a revisit's ICP is what holds the back-end up")
     inlier_distance: float = Field(0.5, gt=0, description="a point within this (m) of the other map is an inlier")
     min_fitness: float = Field(0.5, ge=0, le=1, description="accept only above this inlier fraction")
     max_rmse: float = Field(0.35, gt=0, description="accept only below this inlier RMSE (m)")

@@ -174,7 +174,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | Non
     if len(points) == 0:
         return (points, *extras, np.zeros(0, dtype=np.int64))
     # voxel keys column by column, from the lowest occupied voxel: the (N,3) floor and the
-    # axis-0 reductions numpy would do over rows are several times slower
+    # axis-0 reductions numpy would do over rows (an inner length of 3) cost more than 1-D passes
     keys, spans = [], []
     for i in range(3):
         k = np.floor(points[rows, i] / voxel)
@@ -185,10 +185,10 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | Non
     if volume >= 2**63:  # no flat key fits: rows of keys (never for a map or a scan)
         idx = np.unique(np.stack(keys, axis=1), axis=0, return_index=True)[1]
     else:
-        # int32 keys sort ~1.5x faster (a local map's or a scan's span fits)
+        # int32 keys: half the bytes to sort (a local map's or a scan's span fits)
         x, y, z = (k.astype(np.int32 if volume < 2**31 else np.int64) for k in keys)
         flat = (x * spans[1] + y) * spans[2] + z
-        # np.unique(flat, return_index=True), 1.2-4x faster: an unstable sort, then the smallest
+        # np.unique(flat, return_index=True) minus its stable sort: an unstable sort, then the smallest
         # index of each run of equal keys (the same points, in the same voxel order)
         order = np.argsort(flat)
         ordered = flat[order]

@@ -40,11 +40,11 @@ def odometry_information(config, T_rel: np.ndarray) -> np.ndarray:
 class PoseGraph:
     """Incremental pose graph: add keyframes and factors, `optimize`, read 4x4 estimates."""
 
-    def __init__(self, robust_kernel: str = "cauchy", kernel_width: float = 1.0,
-                 relinearize_threshold: float = 0.01, prior_sigma: float = 1e-6,
-                 extra_iterations: int = 3, anchor_first: bool = True):
-        """anchor_first: the first keyframe added gets a prior fixing it (False when the caller
-        anchors the graph itself with `add_fixed`)."""
+    def __init__(self, robust_kernel: str, kernel_width: float, relinearize_threshold: float = 0.01,
+                 prior_sigma: float = 1e-6, *, extra_iterations: int, anchor_first: bool = True):
+        """robust_kernel, kernel_width, extra_iterations: PoseGraphConfig's (no defaults here: the
+        config holds them). anchor_first: the first keyframe added gets a prior fixing it (False
+        when the caller anchors the graph itself with `add_fixed`)."""
         if robust_kernel not in _KERNELS:
             raise ValueError(f"unknown robust kernel {robust_kernel!r}; one of {sorted(_KERNELS)}")
         params = gtsam.ISAM2Params()

@@ -25,7 +25,7 @@ def _route(n=240, step=2.0):
 
 def _graph(gt, drift_yaw=0.0):
     """Odometry-only graph; each step biased by drift_yaw (rad) so the estimate drifts."""
-    graph = PoseGraph()
+    graph = PoseGraph("cauchy", 1.0, extra_iterations=3)
     est = gt[0].copy()
     graph.add_keyframe(0, est)
     info = sigmas_to_information(ROT, TRANS)

@@ -5,11 +5,16 @@ import numpy as np
 import pytest
 
 from loopclosure.semantics.attributes import DYNAMIC, GROUND, STRUCTURE, attributes_from_labels, labels_from_attributes
-from slam.config import LocalMapConfig, load_config
+from slam.config import DomConfig, LocalMapConfig, load_config
 from slam.local_maps.dom import DynamicOccupancyMap, RangeImage, retain_factor
 from slam.local_maps.builders import AccumulatedLocalMap, DomLocalMap, get_local_map
 
 STILL = dict(max_retain=1.0, prune_log_odds=0.0)  # no forgetting: log-odds add up exactly
+
+
+def dom_map(**values) -> DynamicOccupancyMap:
+    """The map with DomConfig's values (it has no defaults of its own), these ones changed."""
+    return DynamicOccupancyMap(**{**DomConfig().model_dump(), **values})
 
 
 def leaf_points(centre, n=10, spread=0.05, seed=0):
@@ -51,7 +56,7 @@ def in_car_corridor(points, ys=(-6.0, 6.0)):
 
 def test_a_car_driving_through_vanishes_once_its_space_is_seen_free():
     rng = np.random.default_rng(0)
-    dom = DynamicOccupancyMap(leaf_size=0.3, max_points=None)
+    dom = dom_map(leaf_size=0.3, max_points=None)
     acc = AccumulatedLocalMap(window_m=100.0, max_scans=100, voxel_size=0.3, max_range=60.0)
     car_track = np.linspace(-6.0, 6.0, 13)  # the car crosses the street, 1 m per scan
     for y in car_track:
@@ -82,7 +87,7 @@ def test_larger_motion_uncertainty_lowers_every_leafs_confidence():
     scans = [cast(street_scene(-2.0), rng)[0] for _ in range(4)]
     maps = {}
     for sigma in (0.1, 0.8):
-        dom = DynamicOccupancyMap(leaf_size=0.3, max_points=None, prune_log_odds=0.0)
+        dom = dom_map(leaf_size=0.3, max_points=None, prune_log_odds=0.0)
         for p in scans + [np.zeros((0, 3))]:  # the last step: a motion update and no returns
             dom.update(np.eye(4), p, sigma=sigma)
         live = dom._alive[: dom._n]
@@ -96,7 +101,7 @@ def test_larger_motion_uncertainty_lowers_every_leafs_confidence():
 
 # ------------------------------------------------------------------ unit behaviour
 def test_one_hit_per_leaf_per_scan_and_the_clamp():
-    dom = DynamicOccupancyMap(leaf_size=0.5, max_points=None, **STILL)
+    dom = dom_map(leaf_size=0.5, max_points=None, **STILL)
     pts = leaf_points([5.25, 0.25, 0.25], n=50)
     dom.update(np.eye(4), pts)
     assert dom.num_leaves == 1 and dom.log_odds()[0] == pytest.approx(0.85)
@@ -110,8 +115,8 @@ def test_one_hit_per_leaf_per_scan_and_the_clamp():
 
 
 def test_a_leaf_seen_through_loses_log_odds_per_scan():
-    dom = DynamicOccupancyMap(leaf_size=0.3, max_points=None, image_rows=8, image_cols=64,
-                              free_margin_m=0.3, free_margin_fraction=0.0, **STILL)
+    dom = dom_map(leaf_size=0.3, max_points=None, image_rows=8, image_cols=64,
+                  free_margin_m=0.3, free_margin_fraction=0.0, **STILL)
     near = leaf_points([5.25, 0.15, 0.15], n=20, spread=0.02)
     dom.update(np.eye(4), near)
     far = near * 3.0  # a wall behind it along the same rays (15.75, 0.45, 0.45): mid-leaf again
@@ -123,7 +128,7 @@ def test_a_leaf_seen_through_loses_log_odds_per_scan():
 
 
 def test_no_return_means_unknown_not_free():
-    dom = DynamicOccupancyMap(leaf_size=0.3, max_points=None, image_rows=8, image_cols=64, **STILL)
+    dom = dom_map(leaf_size=0.3, max_points=None, image_rows=8, image_cols=64, **STILL)
     dom.update(np.eye(4), leaf_points([5.25, 0.15, 0.15], n=20, spread=0.02))
     behind = leaf_points([-8.25, 0.15, 0.15], n=20, spread=0.02)  # returns only in the opposite direction
     dom.update(np.eye(4), behind)
@@ -131,7 +136,7 @@ def test_no_return_means_unknown_not_free():
 
 
 def test_the_map_follows_the_robot_and_drops_what_leaves_the_extent():
-    dom = DynamicOccupancyMap(leaf_size=0.5, extent_m=20.0, max_points=None, **STILL)
+    dom = dom_map(leaf_size=0.5, extent_m=20.0, max_points=None, **STILL)
     dom.update(np.eye(4), leaf_points([3.25, 0.25, 0.25]))
     T = np.eye(4)
     T[0, 3] = 30.0  # the first leaf is now 27 m behind
@@ -147,7 +152,7 @@ def test_the_map_follows_the_robot_and_drops_what_leaves_the_extent():
 
 
 def test_decayed_leaves_leave_the_export_then_the_store():
-    dom = DynamicOccupancyMap(leaf_size=0.5, max_points=None, max_retain=0.8, sigma_ref_m=1.0, occupancy_threshold=0.6)
+    dom = dom_map(leaf_size=0.5, max_points=None, max_retain=0.8, sigma_ref_m=1.0, occupancy_threshold=0.6)
     dom.update(np.eye(4), leaf_points([4.25, 0.25, 0.25]))
     assert len(dom.export(np.eye(4)).points) == 1
     for _ in range(4):
@@ -159,7 +164,7 @@ def test_decayed_leaves_leave_the_export_then_the_store():
 
 
 def test_majority_vote_of_attributes():
-    dom = DynamicOccupancyMap(leaf_size=0.5, max_points=None, **STILL)
+    dom = dom_map(leaf_size=0.5, max_points=None, **STILL)
     pts = leaf_points([6.2, 0.2, 0.2], n=4)
     for attr in (STRUCTURE, STRUCTURE, GROUND):
         dom.update(np.eye(4), pts, np.full(len(pts), attr, np.uint8))
@@ -175,7 +180,7 @@ def test_range_image_keeps_the_nearest_return_per_pixel():
 
 
 def test_export_is_in_the_requested_frame_and_cropped():
-    dom = DynamicOccupancyMap(leaf_size=0.3, max_points=None, **STILL)
+    dom = dom_map(leaf_size=0.3, max_points=None, **STILL)
     dom.update(np.eye(4), np.array([[5.0, 0.0, 0.0], [40.0, 0.0, 0.0]]) + 0.1)
     T = np.eye(4)
     T[:3, 3] = [5.0, 0.0, 0.0]

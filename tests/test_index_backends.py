@@ -4,20 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from loopclosure.types import Description
 from loopclosure.index import DescriptorIndex
-
-
-class Euclidean:
-    name = "euclidean"
-
-    def distance(self, query: Description, match: Description) -> tuple[float, None]:
-        return float(np.linalg.norm(query.key - match.key)), None
-
-
-def desc(key: np.ndarray) -> Description:
-    key = np.asarray(key, dtype=np.float32)
-    return Description(vector=key, key=key)
+from test_index import EuclideanDescriptor as Euclidean, desc
 
 
 @pytest.mark.parametrize("dim", [20, 256])
@@ -64,7 +52,7 @@ def test_exact_against_sorting_everything():
 
 def test_unknown_backend_is_refused():
     with pytest.raises(ValueError):
-        DescriptorIndex(Euclidean(), backend="annoy")
+        DescriptorIndex(Euclidean(), 10, 50, 30.0, backend="annoy")
 
 
 def test_auto_falls_back_to_numpy_without_faiss(monkeypatch):
@@ -72,10 +60,10 @@ def test_auto_falls_back_to_numpy_without_faiss(monkeypatch):
     from slam.errors import DependencyError
 
     monkeypatch.setattr(index_module, "_import_faiss", lambda: None)
-    index = DescriptorIndex(Euclidean(), exclusion_keyframes=0, exclusion_seconds=0.0)
+    index = DescriptorIndex(Euclidean(), num_candidates=10, exclusion_keyframes=0, exclusion_seconds=0.0)
     assert index.backend == "numpy"
     for i in range(5):
         index.add(i, 0.0, desc(np.full(3, float(i))))
     assert index.query(10, 1.0, desc(np.full(3, 3.1)))[0].match == 3
     with pytest.raises(DependencyError):
-        DescriptorIndex(Euclidean(), backend="faiss")
+        DescriptorIndex(Euclidean(), 10, 50, 30.0, backend="faiss")

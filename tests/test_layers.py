@@ -6,6 +6,7 @@ ones included, since they run too); a package's `__init__` counts as a module of
 from __future__ import annotations
 
 import ast
+import importlib
 import re
 from functools import lru_cache
 from pathlib import Path
@@ -161,3 +162,14 @@ def test_nothing_patches_sys_path(folder):
     patched = [str(p.relative_to(ROOT)) for p in (ROOT / folder).rglob("*.py")
                if p.name != "test_layers.py" and re.search(r"sys\.path\.(insert|append)", p.read_text())]
     assert patched == []
+
+
+def test_every_module_imports():
+    # a name a move left behind (an import dropped, a constant renamed) fails here, not at a user's run
+    failed = []
+    for module in sorted(MODULES):
+        try:
+            importlib.import_module(module)
+        except Exception as e:  # noqa: BLE001 - every failure is reported at once
+            failed.append(f"{module}: {type(e).__name__}: {e}")
+    assert failed == []

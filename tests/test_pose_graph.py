@@ -75,4 +75,4 @@ def test_g2o_export(tmp_path):
 
 def test_unknown_kernel_rejected():
     with pytest.raises(ValueError, match="kernel"):
-        PoseGraph(robust_kernel="nope")
+        PoseGraph(robust_kernel="nope", kernel_width=3.0, extra_iterations=10)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from slam import geometry
+from slam.datasets.kitti import read_calib_tr
 from slam.simulation import SimParams, simulate
 from slam.simulation.route import plan_route
 from slam.simulation.sensor import LabelledScene, Lidar
@@ -24,8 +25,7 @@ def read_scan(seq: Path, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_tr(seq: Path) -> np.ndarray:
-    line = next(x for x in (seq / "calib.txt").read_text().splitlines() if x.startswith("Tr:"))
-    return np.vstack([np.array(line.split()[1:], dtype=float).reshape(3, 4), [0, 0, 0, 1]])
+    return read_calib_tr(seq / "calib.txt")
 
 
 @pytest.fixture(scope="module")

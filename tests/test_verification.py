@@ -11,7 +11,16 @@ from test_scan_context import local_map, make_scene
 from verification.acceptance import Acceptance, AcceptanceMetrics
 from verification.initial_guess import CHAIN, chain_guess, graph_guess, initial_guesses
 from verification.registration import Registration
-from verification.verifier import Verifier, get_verifier
+from verification.verifier import Verifier, get_verifier, verifier_params
+
+# What these tests were written against (the config's values scale and gate the information).
+PLAIN_INFORMATION = dict(information_scale=1.0, max_information=1e4, min_information_ratio=0.0)
+
+
+def verifier_with(registration: Registration, **params) -> Verifier:
+    """get_verifier(**PLAIN_INFORMATION, **params) with `registration` as its ICP stage."""
+    kwargs = verifier_params(**{**PLAIN_INFORMATION, **params})
+    return Verifier(registration, Acceptance(**kwargs[Acceptance]), **kwargs[Verifier])
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +36,7 @@ def match_map(world) -> LocalMap:
 @pytest.mark.parametrize("t, yaw_deg", [([1.5, -0.8, 0.1], 15.0), ([-1.0, 1.7, 0.0], -20.0)])
 def test_icp_recovers_planted_transform(world, match_map, t, yaw_deg):
     T_true = make(rot_z(np.radians(yaw_deg)), t)  # T_match_query
-    out = Registration().align(local_map(world, T_true).points, match_map.points, np.eye(4))
+    out = get_verifier().registration.align(local_map(world, T_true).points, match_map.points, np.eye(4))
     dt, dr = pose_error(T_true, out.T)
     assert out.converged and dt < 0.05 and dr < 0.5, (dt, dr)
 
@@ -35,14 +44,15 @@ def test_icp_recovers_planted_transform(world, match_map, t, yaw_deg):
 def test_hessian_is_rotation_first(world, match_map):
     """Point-to-point ICP has unit per-point weights: the translation block is num_inliers * I."""
     T_true = make(rot_z(0.1), [0.5, 0.2, 0.0])
-    out = Registration(registration_type="ICP").align(local_map(world, T_true).points, match_map.points, T_true)
+    out = get_verifier(registration_type="ICP").registration.align(local_map(world, T_true).points, match_map.points,
+                                                                   T_true)
     np.testing.assert_allclose(out.H[3:, 3:], out.num_inliers * np.eye(3), rtol=1e-6, atol=1e-6)
     assert np.trace(out.H[:3, :3]) > 10 * np.trace(out.H[3:, 3:])  # lever arms of metres scale rotation
 
 
 def test_accepted_with_sane_information(world, match_map):
     T_true = make(rot_z(np.radians(10.0)), [1.0, 0.5, 0.0])
-    verifier = get_verifier(min_information=2.0, max_information=5e3)
+    verifier = get_verifier(**{**PLAIN_INFORMATION, "min_information": 2.0, "max_information": 5e3})
     res = verifier.verify(local_map(world, T_true), match_map, initial_guesses(graph_guess(T_true, np.eye(4))))
     assert res.accepted and res.reason == "accepted" and res.initial_guess == "graph"
     assert res.fitness > 0.9 and res.rmse < 0.2 and res.overlap > 0.9
@@ -55,7 +65,7 @@ def test_accepted_with_sane_information(world, match_map):
 @pytest.mark.parametrize("seed", [1, 2, 3, 4])
 def test_wrong_match_rejected_with_reason(match_map, seed):
     other = local_map(make_scene(seed), np.eye(4))
-    res = get_verifier().verify(other, match_map, initial_guesses(np.eye(4), yaw=0.5))
+    res = get_verifier(**PLAIN_INFORMATION).verify(other, match_map, initial_guesses(np.eye(4), yaw=0.5))
     assert not res.accepted
     assert res.reason.startswith(("fitness", "rmse", "overlap", "structure fitness")), res.reason
     assert not res.information.any()
@@ -64,7 +74,8 @@ def test_wrong_match_rejected_with_reason(match_map, seed):
 
 
 def test_acceptance_reasons():
-    acc = Acceptance(min_fitness=0.3, max_rmse=0.3, min_overlap=0.4, min_structure_fitness=0.4, min_points=10)
+    acc = get_verifier(min_fitness=0.3, max_rmse=0.3, min_overlap=0.4, min_structure_fitness=0.4,
+                       min_points=10).acceptance
     good = dict(fitness=0.9, rmse=0.1, overlap=0.9, num_source=500, num_target=500, structure_fitness=0.8, num_structure=100)
     assert acc.check(AcceptanceMetrics(**good)) == (True, "accepted")
     for change, reason in [({"fitness": 0.21}, "fitness 0.21 < 0.3"), ({"rmse": 0.456}, "rmse 0.456 > 0.3"),
@@ -78,7 +89,7 @@ def test_reverse_revisit_needs_descriptor_yaw(world, match_map):
     T_true = make(rot_z(np.pi + 0.05), [1.2, -0.6, 0.0])  # driving the other way, 1.3 m aside
     query_map = local_map(world, T_true)
     T_world_query = make(rot_z(0.3), [4.0, 1.0, 0.0])  # drifted graph: heading 170 deg off
-    verifier = get_verifier()
+    verifier = get_verifier(**PLAIN_INFORMATION)
     graph_only = verifier.verify(query_map, match_map, initial_guesses(graph_guess(T_world_query, np.eye(4))))
     assert not graph_only.accepted
 
@@ -93,10 +104,10 @@ def test_reverse_revisit_needs_descriptor_yaw(world, match_map):
 
 def test_too_few_points_and_max_correction(world, match_map):
     few = LocalMap(points=match_map.points[:50])
-    res = get_verifier().verify(few, match_map, [("identity", np.eye(4))])
+    res = get_verifier(**PLAIN_INFORMATION).verify(few, match_map, [("identity", np.eye(4))])
     assert not res.accepted and res.reason.startswith("too few points")
     T_true = make(rot_z(0.2), [1.5, 0.0, 0.0])
-    strict = Verifier(acceptance=Acceptance(), max_correction_m=0.5)
+    strict = get_verifier(max_correction_m=0.5, **PLAIN_INFORMATION)
     res = strict.verify(local_map(world, T_true), match_map, [("identity", np.eye(4))])
     assert not res.accepted and res.reason.startswith("correction 1.5")
 
@@ -182,7 +193,7 @@ class _StageSpy(Registration):
     """Records the `coarse` flag of every alignment."""
 
     def __init__(self, **kw):
-        super().__init__(**kw)
+        super().__init__(**verifier_params(**kw)[Registration])
         self.calls: list[bool] = []
 
     def align_prepared(self, source, target, T_init, coarse=True):
@@ -196,12 +207,12 @@ def test_a_chained_guess_runs_the_final_stage_alone(world, match_map):
     near = make(rot_z(np.radians(12.3)), [1.25, -0.58, 0.0])  # a loop's carried-over pose: centimetres off
     for name, coarse in ((CHAIN, [False]), ("graph", [True])):
         spy = _StageSpy()
-        res = Verifier(spy).verify(query, match_map, [(name, near)])
+        res = verifier_with(spy).verify(query, match_map, [(name, near)])
         assert res.accepted and res.initial_guess == name
         assert spy.calls == coarse, (name, spy.calls)
         assert pose_error(T_true, res.T_match_query)[0] < 0.05
     spy = _StageSpy(fine_first_fraction=0.0)  # off
-    Verifier(spy).verify(query, match_map, [(CHAIN, near)])
+    verifier_with(spy).verify(query, match_map, [(CHAIN, near)])
     assert spy.calls == [True]
 
 
@@ -210,7 +221,7 @@ def test_a_chained_guess_that_fails_falls_back_to_the_others(world, match_map):
     ground overlaps anywhere, so GICP alone may be tried first); then the graph's guess runs."""
     T_true = make(rot_z(np.radians(-10.0)), [0.8, 1.0, 0.0])
     spy = _StageSpy()
-    res = Verifier(spy).verify(local_map(world, T_true), match_map,
+    res = verifier_with(spy).verify(local_map(world, T_true), match_map,
                                [(CHAIN, make(rot_z(np.radians(60.0)), [6.0, -5.0, 0.0])), ("graph", T_true)])
     assert res.accepted and res.initial_guess == "graph"
     assert spy.calls[-2:] == [True, True], spy.calls

@@ -67,15 +67,16 @@ class Acceptance:
 
     def __init__(
         self,
-        inlier_distance: float = 0.5,
-        overlap_voxel: float = 1.0,
-        min_fitness: float = 0.5,
-        max_rmse: float = 0.35,
-        min_overlap: float = 0.3,
-        structure_max_normal_z: float = 0.7,
-        min_structure_fitness: float = 0.4,
-        min_points: int = 100,
-        num_threads: int = 1,
+        *,
+        inlier_distance: float,
+        overlap_voxel: float,
+        min_fitness: float,
+        max_rmse: float,
+        min_overlap: float,
+        structure_max_normal_z: float,
+        min_structure_fitness: float,
+        min_points: int,
+        num_threads: int,
     ):
         self.inlier_distance = inlier_distance
         self.overlap_voxel = overlap_voxel
@@ -94,7 +95,7 @@ class Acceptance:
         """Prepare (M,3) target points (and their (M,3) unit normals, target frame) for `metrics`.
 
         tree: a small_gicp KdTree already built on exactly these points (reused, not rebuilt:
-        its multi-threaded search is also ~3x faster than cKDTree's here)."""
+        its search is multi-threaded, where cKDTree's here is not)."""
         points = np.asarray(points)
         if tree is None and len(points):
             tree = cKDTree(points)

@@ -84,17 +84,18 @@ class Registration:
 
     def __init__(
         self,
-        voxel_size: float = 0.5,
-        max_correspondence_distance: float = 1.0,
-        coarse_correspondence_distances: tuple[float, ...] = (5.0, 2.5),
-        registration_type: str = "GICP",
-        coarse_registration_type: str = "PLANE_ICP",
-        coarse_voxel_size: float | None = 1.0,
+        *,
+        voxel_size: float,
+        max_correspondence_distance: float,
+        coarse_correspondence_distances: tuple[float, ...],
+        registration_type: str,
+        coarse_registration_type: str,
+        coarse_voxel_size: float | None,
+        num_threads: int,
+        coarse_min_inlier_fraction: float,
+        fine_first_fraction: float,
         num_neighbors: int = 20,
         max_iterations: int = 30,
-        num_threads: int = 2,
-        coarse_min_inlier_fraction: float = 0.2,
-        fine_first_fraction: float = 0.5,
     ):
         for kind in (registration_type, coarse_registration_type):
             if kind not in REGISTRATION_TYPES:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 from loopclosure.types import LocalMap
+from slam.config import VerificationConfig
 from slam.geometry import pose_error, transform_points
 from verification.acceptance import Acceptance
 from verification.initial_guess import CHAIN
@@ -20,11 +21,13 @@ logger = logging.getLogger(__name__)
 class Verifier:
     """ICP + acceptance gates + information matrix for one candidate.
 
-    registration, acceptance: the stages (defaults when None).
+    The values the config sets have no default here (nor in the stages): VerificationConfig holds
+    them, and `get_verifier` builds a Verifier from it.
+    registration, acceptance: the stages.
     information_scale: the small_gicp Hessian is divided by its inlier count (so it does not grow
         with map density) and multiplied by this.
     min_information, max_information: eigenvalue clip of the result (rad^-2 / m^-2 mixed, GTSAM
-        order); raw Hessians of 30k points are far too confident. 1e4 ~ 1 cm / 0.6 deg sigma.
+        order); raw Hessians of 30k points are far too confident (1e4 ~ 1 cm / 0.6 deg sigma).
     max_correction_m, max_correction_deg: reject when ICP moved farther than this from the guess
         it started from (None: no limit).
     min_information_ratio: reject when the translation block of the information (as returned:
@@ -37,20 +40,21 @@ class Verifier:
 
     def __init__(
         self,
-        registration: Registration | None = None,
-        acceptance: Acceptance | None = None,
-        information_scale: float = 1.0,
-        min_information: float = 1.0,
-        max_information: float = 1e4,
-        max_correction_m: float | None = None,
-        max_correction_deg: float | None = None,
-        min_information_ratio: float = 0.0,
+        registration: Registration,
+        acceptance: Acceptance,
+        *,
+        information_scale: float,
+        min_information: float,
+        max_information: float,
+        max_correction_m: float | None,
+        max_correction_deg: float | None,
+        min_information_ratio: float,
         require_converged: bool = True,
         stop_on_accept: bool = True,
         cache_size: int = 16,
     ):
-        self.registration = registration or Registration()
-        self.acceptance = acceptance or Acceptance()
+        self.registration = registration
+        self.acceptance = acceptance
         self.information_scale = information_scale
         self.min_information = min_information
         self.max_information = max_information
@@ -160,11 +164,13 @@ class Verifier:
         )
 
 
-def get_verifier(config: Any = None, /, **params) -> Verifier:
-    """A Verifier from a config section (anything with `model_dump()`, e.g. pydantic) and/or flat
-    keyword values; keywords win. Each name goes to the stage whose constructor takes it
-    (`Registration`, `Acceptance` or `Verifier`); unknown names raise ConfigError."""
-    values = dict(config.model_dump()) if config is not None else {}
+def verifier_params(config: Any = None, /, **params) -> dict[type, dict]:
+    """Keyword values of each stage's constructor ({Registration: ..., Acceptance: ..., Verifier:
+    ...}): VerificationConfig's defaults, updated from a config section (anything with
+    `model_dump()`, e.g. pydantic) and then from flat keyword values. Each name goes to the stage
+    whose constructor takes it; unknown names raise ConfigError."""
+    values = VerificationConfig().model_dump()
+    values.update(config.model_dump() if config is not None else {})
     values.update(params)
     stages = {cls: set(inspect.signature(cls).parameters) - {"registration", "acceptance"}
               for cls in (Registration, Acceptance, Verifier)}
@@ -173,5 +179,11 @@ def get_verifier(config: Any = None, /, **params) -> Verifier:
         from slam.errors import ConfigError
 
         raise ConfigError(f"verification: unknown parameter(s) {', '.join(unknown)}")
-    kwargs = {cls: {k: v for k, v in values.items() if k in names} for cls, names in stages.items()}
+    return {cls: {k: v for k, v in values.items() if k in names} for cls, names in stages.items()}
+
+
+def get_verifier(config: Any = None, /, **params) -> Verifier:
+    """A Verifier from a config section and/or flat keyword values, as `verifier_params` (keywords
+    win, VerificationConfig's defaults fill in the rest)."""
+    kwargs = verifier_params(config, **params)
     return Verifier(Registration(**kwargs[Registration]), Acceptance(**kwargs[Acceptance]), **kwargs[Verifier])

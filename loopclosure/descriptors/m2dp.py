@@ -117,7 +117,7 @@ class M2dp:
         local = (local / np.sqrt(max_r2)).astype(np.float32)  # radii in [0, 1]
         # one matrix product each: many small BLAS calls stall when a BLAS thread shares a busy core
         x, y = local @ self.plane_x, local @ self.plane_y
-        # blocks of points keep the (block, planes) temporaries in cache: ~4x faster than one pass
+        # blocks of points keep the (block, planes) temporaries in cache, where one pass would not
         counts = np.zeros(self.num_planes * self.num_rings * self.num_sectors, dtype=np.int64)
         for start in range(0, len(local), _BLOCK_POINTS):
             block = slice(start, start + _BLOCK_POINTS)

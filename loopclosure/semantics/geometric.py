@@ -10,8 +10,8 @@
    and up to the top of the view (a HDL-64E sees nothing above +2 degrees, so a 20 m facade 10 m
    away shows only its lowest 2 m) are STRUCTURE; the rest (poles, trunks, crowns, fences, hedges,
    signs) is OBJECT.
-Points more than 1 m below the ground are UNKNOWN. All of it is vectorised numpy/scipy; a
-100k-point local map takes about 12 ms on one core (slam/bench/segmentation_iou.py). The default
+Points more than 1 m below the ground are UNKNOWN. All of it is vectorised numpy/scipy, so it
+runs on every keyframe map of a SLAM run (timed by slam/bench/segmentation_iou.py). The default
 thresholds were tuned on synthetic sequence 2000 (scans and 5-scan maps).
 """
 from __future__ import annotations

@@ -1,12 +1,11 @@
 """Height above the local ground for every point of a scan or local map, with Patchwork++ as the ground seed.
 
 Patchwork++ (pypatchworkpp) segments the ground of a subsample of the cloud (at most `max_points`,
-taken by stride: its cost is linear in the points, about 0.2 us each on one core, so a 100k-point
-local map alone would take 20 ms; on 15k of a map's 100k points the ground IoU drops by 0.005 on
-synthetic data). It assumes a sensor at the origin `sensor_height` m above the
-ground, which holds for a local map in its keyframe's frame as for a scan. Its ground points give a
-mean ground height per grid column; empty columns take the nearest column's height; every point is
-then measured against its column.
+taken by stride: its cost is linear in the points, and the ground is smooth enough that a
+subsample of a local map finds it nearly as well; docs/results.md). It assumes a sensor at the
+origin `sensor_height` m above the ground, which holds for a local map in its keyframe's frame as
+for a scan. Its ground points give a mean ground height per grid column; empty columns take the
+nearest column's height; every point is then measured against its column.
 """
 from __future__ import annotations
 

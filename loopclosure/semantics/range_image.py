@@ -1,13 +1,15 @@
 """Two-layer spherical range image of a cloud in its sensor frame: rows = elevation, columns = azimuth.
 
-Row 0 is the top (fov_up), column 0 looks backwards (azimuth pi) and azimuth decreases to the right,
-as a spinning Velodyne sweeps; elevations outside the field of view are clipped into the first or
-last row (a local map holds ground seen steeply from its other scans). Each pixel shows its nearest
+The range-image convention of pse-slam, defined once in `image_coordinates` (the DOM's free-space
+image, slam/local_maps/dom.py, uses it too): row 0 is the top (fov_up), column 0 looks backwards
+(azimuth pi) and azimuth decreases to the right, as a spinning Velodyne sweeps. Here elevations
+outside the field of view are clipped into the first or last row (a local map holds ground seen
+steeply from its other scans), and columns wrap around. Each pixel shows its nearest
 and its farthest point (layers 0 and 1, three channels each: range / RANGE_SCALE, sensor-frame
 z / Z_SCALE, validity). A single scan has about one point per pixel, so the layers mostly agree; in
 a local map the far layer holds what the near one hides (the road behind a parked car), and every
-point takes the class of the layer whose range is closer to its own. With the near layer only, the
-best possible IoU on 20-scan synthetic maps is 0.61 for cars; with both it is 0.95.
+point takes the class of the layer whose range is closer to its own. With the near layer only,
+what a nearer surface hides in a multi-scan map (most of a parked car) could never be labelled.
 """
 from __future__ import annotations
 
@@ -40,6 +42,15 @@ class RangeImage:
     winner: np.ndarray
 
 
+def image_coordinates(el: np.ndarray, az: np.ndarray, top: float, rows_per_rad: float,
+                      width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous (row, column) of directions (elevation el, azimuth az, rad; float32 in, float32 out)
+    in the one convention: rows counted down from elevation `top`, `rows_per_rad` of them per radian;
+    column 0 at azimuth pi, `width` columns per turn, azimuth decreasing to the right. Pixel (i, j)
+    covers [i, i+1) x [j, j+1); truncation, clipping and wrapping are the caller's."""
+    return (top - el) * rows_per_rad, (np.pi - az) * (width / (2 * np.pi))
+
+
 def project(points: np.ndarray, spec: RangeImageSpec) -> RangeImage:
     """Range image of points (N,3) m in their sensor frame (z up)."""
     pts = np.asarray(points, dtype=np.float32)
@@ -48,8 +59,9 @@ def project(points: np.ndarray, spec: RangeImageSpec) -> RangeImage:
     az = np.arctan2(pts[:, 1], pts[:, 0])
     el = np.arcsin(np.clip(pts[:, 2] / r, -1.0, 1.0))
     up, down = float(np.radians(spec.fov_up_deg)), float(np.radians(spec.fov_down_deg))  # weak scalars: stay float32
-    row = np.clip(((up - el) * (H / (up - down))).astype(np.int64), 0, H - 1)
-    col = ((np.pi - az) * (W / (2 * np.pi))).astype(np.int64) % W
+    u, v = image_coordinates(el, az, up, H / (up - down), W)
+    row = np.clip(u.astype(np.int64), 0, H - 1)
+    col = v.astype(np.int64) % W
     pixel = row * W + col
     near, far = np.full(H * W, np.inf, dtype=np.float32), np.zeros(H * W, dtype=np.float32)
     np.minimum.at(near, pixel, r)

@@ -38,17 +38,14 @@ def simulated_scans(count: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray
 def kitti_scans(real: Path, repeats: int = 10) -> list[tuple[np.ndarray, np.ndarray, None]]:
     """The consecutive real frames 0-5 of KITTI 00 with ground truth in the LiDAR frame, repeated."""
     from slam.datasets.kitti import read_bin
-    from slam.geometry import from_kitti_rows
+    from slam.datasets.poses_io import read_kitti_poses
+    from slam.simulation.along import read_tr
 
     velo, poses = real / "kitti00_frames" / "velodyne", real / "kitti_poses"
     if not (velo / "000000.bin").is_file():
         return []
-    rows = np.loadtxt(poses / "00.txt")[:6]
-    Tr = np.eye(4)
-    calib = {line.split()[0]: line.split()[1:] for line in (poses / "calib_Tr_velo_to_cam.txt").read_text().splitlines()
-             if line.strip() and not line.startswith("#")}
-    Tr[:3, :4] = np.array(calib["00"], dtype=float).reshape(3, 4)
-    T = np.linalg.inv(Tr) @ from_kitti_rows(rows) @ Tr
+    Tr = read_tr(poses / "calib_Tr_velo_to_cam.txt", "00")
+    T = np.linalg.inv(Tr) @ read_kitti_poses(poses / "00.txt")[:6] @ Tr
     frames = [read_bin(velo / f"{k:06d}.bin")[:, :3].astype(np.float64) for k in range(6)]
     return [(T[k], frames[k], None) for _ in range(repeats) for k in range(6)]
 

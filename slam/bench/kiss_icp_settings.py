@@ -11,17 +11,12 @@ whether any KISS-ICP setting reaches the 10 Hz real-time target before loop clos
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
-import numpy as np
-
-
+from slam.bench.odometry_kinds import time_odometry
 from slam.config import load_config
 from slam.datasets import get_dataset
-from slam.evaluation.trajectory import evaluate_trajectories
 from slam.odometry.kinds import KissOdometry
-from slam.odometry.deskew import resolve_azimuth_times, sweep_times
 
 
 def main(argv=None) -> list[dict]:
@@ -38,14 +33,10 @@ def main(argv=None) -> list[dict]:
     for setting in args.settings.split(","):
         voxel, per_voxel = setting.split(":")
         cfg = load_config(None, odometry={"voxel_size": float(voxel), "max_points_per_voxel": int(per_voxel)})
-        azimuth = resolve_azimuth_times(cfg, dataset)
-        odometry = KissOdometry(cfg.data, cfg.odometry)
-        start = time.perf_counter()
-        poses = np.stack([odometry.register(f.points, sweep_times(f, azimuth)).T_world_scan for f in frames])
-        wall = time.perf_counter() - start
-        ate = evaluate_trajectories(dataset.gt_poses[:n], poses, odometry=poses)["before"]["ate_rmse_m"]
-        rows.append({"voxel_size": float(voxel), "max_points_per_voxel": int(per_voxel), "fps": n / wall, "ate_m": ate})
-        print(f"voxel {voxel} m, {per_voxel} points per voxel: {n / wall:.2f} scans/s, odometry ATE {ate:.3f} m",
+        fps, before = time_odometry(frames, dataset, cfg, KissOdometry(cfg.data, cfg.odometry))
+        ate = before["ate_rmse_m"]
+        rows.append({"voxel_size": float(voxel), "max_points_per_voxel": int(per_voxel), "fps": fps, "ate_m": ate})
+        print(f"voxel {voxel} m, {per_voxel} points per voxel: {fps:.2f} scans/s, odometry ATE {ate:.3f} m",
               flush=True)
     return rows
 

@@ -27,17 +27,21 @@ from slam.bench.overrides import apply_overrides, parse_set
 from slam.odometry.deskew import resolve_azimuth_times, sweep_times
 
 
-def run_kind(frames, dataset, kind: str, overrides: dict) -> dict:
-    """One odometry kind over the frames: {kind, fps, ate_m, kitti_t_pct}."""
-    cfg = apply_overrides(load_config(), {**overrides, "odometry.kind": kind})
+def time_odometry(frames, dataset, cfg, odometry) -> tuple[float, dict]:
+    """(scans per second, the odometry's trajectory metrics: evaluate_trajectories' "before") of
+    `odometry` registering the frames (read up front) of `dataset`, deskewed as `cfg` says."""
     azimuth = resolve_azimuth_times(cfg, dataset)
-    odometry = make_odometry(cfg.data, cfg.odometry)
     start = time.perf_counter()
     poses = np.stack([odometry.register(f.points, sweep_times(f, azimuth)).T_world_scan for f in frames])
     wall = time.perf_counter() - start
-    before = evaluate_trajectories(dataset.gt_poses[: len(frames)], poses, odometry=poses)["before"]
-    return {"kind": kind, "fps": len(frames) / wall, "ate_m": before["ate_rmse_m"],
-            "kitti_t_pct": before.get("kitti_t_err_pct")}
+    return len(frames) / wall, evaluate_trajectories(dataset.gt_poses[: len(frames)], poses, odometry=poses)["before"]
+
+
+def run_kind(frames, dataset, kind: str, overrides: dict) -> dict:
+    """One odometry kind over the frames: {kind, fps, ate_m, kitti_t_pct}."""
+    cfg = apply_overrides(load_config(), {**overrides, "odometry.kind": kind})
+    fps, before = time_odometry(frames, dataset, cfg, make_odometry(cfg.data, cfg.odometry))
+    return {"kind": kind, "fps": fps, "ate_m": before["ate_rmse_m"], "kitti_t_pct": before.get("kitti_t_err_pct")}
 
 
 def main(argv=None) -> list[dict]:

@@ -19,13 +19,11 @@ import gtsam
 import numpy as np
 from scipy.spatial import cKDTree
 
-
-from slam.bench.real_data import KITTI_POSES
 from slam import geometry
+from slam.bench.real_data import KITTI_POSES
 from slam.datasets.poses_io import read_kitti_poses
 from slam.evaluation.trajectory import ate
 
-REAL = KITTI_POSES
 MODELS = [(0.05, 0.02, 0.1, 0.5), (0.02, 0.05, 0.1, 0.5), (0.1, 0.02, 0.1, 0.5), (0.05, 0.02, 0.5, 2.0)]
 
 
@@ -52,11 +50,11 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=4.0)
     ap.add_argument("--stride", type=int, default=3)
     args = ap.parse_args()
-    if not REAL.is_dir():
-        raise SystemExit(f"{REAL}: the real KITTI poses are absent")
+    if not KITTI_POSES.is_dir():
+        raise SystemExit(f"{KITTI_POSES}: the real KITTI poses are absent")
     for seq in args.sequences.split(","):
-        gt = read_kitti_poses(REAL / f"{seq}.txt")
-        odo = read_kitti_poses(REAL / "estimated" / "longruidong_myloam" / f"{seq}.txt")
+        gt = read_kitti_poses(KITTI_POSES / f"{seq}.txt")
+        odo = read_kitti_poses(KITTI_POSES / "estimated" / "longruidong_myloam" / f"{seq}.txt")
         n = min(len(gt), len(odo))
         gt, odo = gt[:n], odo[:n]
         nodes = list(range(0, n, args.stride))

@@ -1,6 +1,6 @@
 """`pse-slam bench places`: the paper's place-recognition benchmark on synthetic worlds never trained on.
 
-Protocol (see DESIGN.md, "Evaluation protocols"): in each world (seeds >= 1000; training uses < 1000)
+Protocol (see docs/design.md, "Evaluation protocols"): in each world (seeds >= 1000; training uses < 1000)
 places are arc lengths at least `spacing_m` apart. The reference pass has one local map per place
 (turn 0, parked cars `pass_cars(0)`). Every (shift d, turn a) cell is a query pass with its own cars
 and noise: one local map per place at arc length s + d or s - d (sign drawn per place, flipped if
@@ -37,6 +37,8 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 PROTOCOL_VERSION = 1
+# The paper's cells, the one definition of the averaging range ('paper_cells', the CLI's table):
+# shifts 0 to PAPER_MAX_SHIFT_M (m) x turns 0 to PAPER_MAX_TURN_DEG (deg).
 PAPER_MAX_SHIFT_M, PAPER_MAX_TURN_DEG = 8.0, 135.0
 DRIVE_WARMUP_M, DRIVE_STEP_M = 10.0, 1.0
 LOCAL_MAP_KINDS = ("dom", "accumulate", "scan")
@@ -476,7 +478,8 @@ def evaluate(setup: BenchSetup, built: dict, store: RowStore, progress: bool = F
 
 
 def _average(rows: list[dict], paper: bool) -> dict | None:
-    """Mean recall over the cells (paper: shifts <= 8 m and turns <= 135 deg only); None if no cell."""
+    """Mean recall over the cells (paper: shifts <= PAPER_MAX_SHIFT_M and turns <= PAPER_MAX_TURN_DEG
+    only); None if no cell."""
     keep = [r for r in rows if not paper or (r["shift_m"] <= PAPER_MAX_SHIFT_M and r["turn_deg"] <= PAPER_MAX_TURN_DEG)]
     if not keep:
         return None

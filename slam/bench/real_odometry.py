@@ -9,9 +9,9 @@ scanned there, so the SCANS ARE SYNTHETIC; the odometry is the real A-LOAM estim
 with `--odometry` (index-matched, camera frame converted with the sequence's Tr), and the result
 is scored against two ground truths: the KITTI file, and the poses the scans were cast from (the
 same but with z put on the synthetic ground, since KITTI's ground truth disagrees with itself in
-z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (> 1 m or > 5 deg)
-are counted against the cast poses: the scans' own truth. Each sequence resumes from what it
-wrote (the scans, then the run, then the scores).
+z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (off by more than
+slam.evaluation.loops.WRONG_LOOP_M or WRONG_LOOP_DEG) are counted against the cast poses: the
+scans' own truth. Each sequence resumes from what it wrote (the scans, then the run, then the scores).
 """
 from __future__ import annotations
 
@@ -21,19 +21,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-REAL = KITTI_POSES
-
-
-def _progress(desc: str):
-    bar = tqdm(desc=desc, unit="scan", dynamic_ncols=True)
-
-    def update(done: int, total: int) -> None:
-        bar.total, bar.n = total, done
-        bar.refresh()
-
-    return bar, update
+from slam.bench.progress import progress_bar
+from slam.bench.real_data import KITTI_POSES
 
 
 def run_one(seq: str, out: Path, real: Path, config) -> dict:
@@ -49,7 +39,7 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     gt_file, odo_file = real / f"{seq}.txt", real / "estimated" / "longruidong_myloam" / f"{seq}.txt"
     tr = read_tr(real / "calib_Tr_velo_to_cam.txt", seq)
     world = out / f"world_{seq}"
-    bar, update = _progress(f"scans {seq}")
+    bar, update = progress_bar(f"scans {seq}")
     simulate_along(world, read_kitti_poses(gt_file), tr, seed=int(seq), progress=update)
     bar.close()
     dataset = get_dataset("kitti", world, sequence="00")
@@ -81,7 +71,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sequences", default="00,05,08")
     parser.add_argument("--output", type=Path, default=Path("results/real_odometry"))
-    parser.add_argument("--real", type=Path, default=REAL, help="the kitti_poses folder of the real data")
+    parser.add_argument("--real", type=Path, default=KITTI_POSES, help="the kitti_poses folder of the real data")
     parser.add_argument("--config", type=Path, default=None)
     args = parser.parse_args()
     if not (args.real / "estimated" / "longruidong_myloam").is_dir():

@@ -5,11 +5,7 @@ parts of it (the second run loaded with the first's saved session and joined to 
 trajectory (the first session's scans, then the second's, each pose in the first's map frame)
 and the single run are scored against ground truth with one SE(3) alignment each.
 
-`bench_relocalize`: a session is mapped over the first part of a drive (ground-truth odometry, so
-the map is as good as a loop-closed one), then single scans are ray-cast at random poses within
-`max_offset_m` of the mapped route, at any heading, with their own parked cars; and at poses on
-streets of the same town farther than `unmapped_m` from any mapped pose, and in a town never
-mapped. A mapped query is right when the answer is within 1 m and 5 deg of the truth.
+`bench_relocalize`: see RELOCALIZE_PROTOCOL (also written into relocalize.json).
 """
 from __future__ import annotations
 
@@ -25,6 +21,7 @@ from slam.config import SlamConfig, load_config
 from slam.datasets import get_dataset
 from slam.datasets.base import Subsequence
 from slam.odometry.external import ExternalOdometry
+from slam.evaluation.loops import WRONG_LOOP_DEG, WRONG_LOOP_M, within_loop_tolerance
 from slam.evaluation.trajectory import ate
 from slam.relocalize import Relocalizer
 from slam.runner import run_sequence
@@ -32,6 +29,12 @@ from slam.session import load_session
 from slam.simulation import simulate
 
 logger = logging.getLogger(__name__)
+RELOCALIZE_PROTOCOL = (
+    "`bench_relocalize`: a session is mapped over the first part of a drive (ground-truth odometry, so the map "
+    "is as good as a loop-closed one), then single scans are ray-cast at random poses within `max_offset_m` of "
+    "the mapped route, at any heading, with their own parked cars; and at poses on streets of the same town "
+    "farther than `unmapped_m` from any mapped pose, and in a town never mapped. A mapped query is right when "
+    f"the answer is within {WRONG_LOOP_M:g} m and {WRONG_LOOP_DEG:g} deg of the truth.")
 
 
 def _world(folder: Path, seed: int, scans: int | None):
@@ -140,13 +143,14 @@ def bench_relocalize(output: Path, seed: int = 1, scans: int | None = None, map_
             rows.append(row)
             bar.update()
     bar.close()
-    summary = {"protocol": __doc__.split("\n\n")[2].replace("\n", " "), "seed": seed, "map_scans": n_map,
+    summary = {"protocol": RELOCALIZE_PROTOCOL, "seed": seed, "map_scans": n_map,
                "max_offset_m": max_offset_m, "unmapped_m": unmapped_m, "groups": {}}
     for name, *_ in groups:
         g = [r for r in rows if r["group"] == name]
         if not g:
             continue
-        right = [r for r in g if r["found"] and r.get("error_m") is not None and r["error_m"] <= 1.0 and r["error_deg"] <= 5.0]
+        right = [r for r in g if r["found"] and r.get("error_m") is not None
+                 and within_loop_tolerance(r["error_m"], r["error_deg"])]
         summary["groups"][name] = {"queries": len(g), "found": sum(r["found"] for r in g), "right": len(right),
                                    "lost": sum(not r["found"] for r in g),
                                    "recall": len(right) / len(g) if name == "mapped" else None,

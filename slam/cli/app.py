@@ -96,15 +96,9 @@ def int_ranges(text: str) -> list[int]:
 
 
 def simulate_with_bar(run_simulation, output: Path, seed: int, scans: Optional[int], params=None) -> Path:
-    from tqdm import tqdm
+    from slam.bench.progress import progress_bar
 
-    bar = tqdm(desc="simulate", unit="scan", dynamic_ncols=True)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.n = done
-        bar.refresh()
-
+    bar, progress = progress_bar("simulate")
     try:
         return run_simulation(Path(output), seed, num_scans=scans, params=params, progress=progress)
     finally:

@@ -11,18 +11,6 @@ import typer
 
 from slam.cli.app import DATA_ARG, DESC_OPT, LOADER_OPT, SEQ_OPT, TOPIC_OPT, SET_OPT, cli_config, csv_list, bench_app, print_table, simulate_with_bar, user_errors
 
-def _bar(desc: str, show: bool):
-    from tqdm import tqdm
-
-    bar = tqdm(desc=desc, unit="it", dynamic_ncols=True, disable=not show)
-
-    def progress(done: int, total: int) -> None:
-        bar.total, bar.n = total, done
-        bar.refresh()
-
-    return bar, progress
-
-
 @bench_app.command("places")
 @user_errors
 def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", help="results folder (default "
@@ -95,8 +83,10 @@ def _print_bench_table(methods: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title="place recognition: recall averaged over shifts 0-8 m x turns 0-135 deg; "
-                        "R@1 all: every cell; ms: describe() wall time per map")
+    from slam.bench.places import PAPER_MAX_SHIFT_M, PAPER_MAX_TURN_DEG
+
+    table = Table(title=f"place recognition: recall averaged over shifts 0-{PAPER_MAX_SHIFT_M:g} m x turns "
+                        f"0-{PAPER_MAX_TURN_DEG:g} deg; R@1 all: every cell; ms: describe() wall time per map")
     for col in ("method", "R@1", "R@10", "R@1%", "R@1 all", "ms", "ms p95", "cpu ms", "places", "queries"):
         table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
     for name, m in methods.items():
@@ -156,6 +146,7 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
                        progress: bool = typer.Option(True)) -> None:
     """Time per stage (per frame / per keyframe, median and p95), fps and peak memory of full SLAM."""
     from slam.bench.pipeline import TABLE_COLUMNS, bench_pipeline, save_report, table_rows
+    from slam.bench.progress import progress_bar
     from slam.datasets import get_dataset
     from slam.bench.overrides import load_with_overrides, sweep
 
@@ -167,7 +158,7 @@ def bench_pipeline_cmd(data: Path = typer.Option(Path("data/demo"), help="KITTI-
         from slam.simulation import simulate as run_simulation
 
         simulate_with_bar(run_simulation, data, 0, None)
-    bar, report_progress = _bar("bench pipeline", progress)
+    bar, report_progress = progress_bar("bench pipeline", "it", progress)
     try:
         report = bench_pipeline(get_dataset(dataloader, data, sequence=sequence), cfg, scans, report_progress,
                                 baseline=baseline)
@@ -202,10 +193,11 @@ def bench_scale_cmd(size: int = typer.Option(10000, help="keyframes to replay"),
                     progress: bool = typer.Option(True)) -> None:
     """Retrieval and iSAM2 graph-update time and memory as a synthetic map grows (no scans)."""
     from slam.bench.scale import replay
+    from slam.bench.progress import progress_bar
     from slam.config import load_config
 
     marks = [int(v) for v in checkpoints.split(",") if v.strip()]
-    bar, report_progress = _bar("bench scale", progress)
+    bar, report_progress = progress_bar("bench scale", "it", progress)
     try:
         result = replay(load_config(config), size=size, checkpoints=marks, window=window, seed=seed,
                         loop_every=loop_every, index_backend=backend, progress=report_progress)

@@ -20,7 +20,10 @@ def _print_summary(summary) -> None:
         before, after = traj["before"]["ate_rmse_m"], traj["after"]["ate_rmse_m"]
         typer.echo(f"ATE (SE(3)-aligned RMSE): before loop closure {before:.3f} m, after {after:.3f} m "
                    f"({after / before:.2f}x)" if before else f"ATE after {after:.3f} m")
-        typer.echo(f"wrong loops (> 1 m or > 5 deg off ground truth): {m['loops'].get('wrong', 0)}")
+        from slam.evaluation.loops import WRONG_LOOP_DEG, WRONG_LOOP_M
+
+        typer.echo(f"wrong loops (> {WRONG_LOOP_M:g} m or > {WRONG_LOOP_DEG:g} deg off ground truth): "
+                   f"{m['loops'].get('wrong', 0)}")
     typer.echo(f"{m['fps']:.1f} scans/s, peak memory {m['peak_memory_mb']:.0f} MB")
 
 

@@ -50,6 +50,19 @@ class Dataset(Protocol):
     def from_gt_frame(self, poses: np.ndarray) -> np.ndarray: ...
 
 
+class SensorFrameTruth:
+    """to_gt_frame / from_gt_frame of a reader with no ground-truth frame of its own (a plain folder,
+    a bag): identity both ways."""
+
+    def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        """Identity: there is no separate ground-truth frame."""
+        return np.asarray(poses)
+
+    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
+        """Identity, the inverse of to_gt_frame."""
+        return np.asarray(poses)
+
+
 def iterate(dataset: Dataset) -> Iterator[Frame]:
     """Frames in order."""
     for i in range(len(dataset)):
@@ -75,7 +88,7 @@ def check_points(points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarra
     if points.ndim != 2 or points.shape[1] < 3:
         raise BadScanError(source, f"expected an (N,3+) point array, got shape {points.shape}")
     raw = points[:, :3]
-    # False for NaN and inf too; on the input's own dtype, per column (an (N,3) all(axis=1) is ~5x slower)
+    # False for NaN and inf too; on the input's own dtype, per column (no (N,3) temporaries)
     keep = (np.abs(raw[:, 0]) < 1e5) & (np.abs(raw[:, 1]) < 1e5) & (np.abs(raw[:, 2]) < 1e5)
     if not keep.any():
         raise BadScanError(source, "scan has no usable points (empty, or all NaN/inf/huge)")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slam.datasets.base import Frame, check_points, checked_index, normalise_times
+from slam.datasets.base import Frame, SensorFrameTruth, check_points, checked_index, normalise_times
 from slam.datasets.kitti import read_bin
 from slam.errors import BadScanError, DataError, DependencyError
 
@@ -81,7 +81,7 @@ def read_scan_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return read_open3d(path)
 
 
-class FolderDataset:
+class FolderDataset(SensorFrameTruth):
     """Lazy reader of every .bin/.pcd/.ply in one folder (not recursive)."""
 
     def __init__(self, data_dir: str | Path):
@@ -111,11 +111,3 @@ class FolderDataset:
     def stamps(self) -> np.ndarray | None:
         """None: a plain folder carries no scan times."""
         return None
-
-    def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
-        """Identity: there is no separate ground-truth frame."""
-        return np.asarray(poses)
-
-    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
-        """Identity, the inverse of to_gt_frame."""
-        return np.asarray(poses)

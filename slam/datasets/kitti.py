@@ -50,22 +50,35 @@ def correct_scan(points: np.ndarray) -> np.ndarray:
     return points * c + np.cross(axis, points) * s + axis * (axis * points).sum(1, keepdims=True) * (1 - c)
 
 
+def tr_numbers(lines: list[str]) -> list[str] | None:
+    """The 12 number tokens of the first `Tr:` line of a KITTI calib.txt's lines, or None without one."""
+    for line in lines:
+        key, _, rest = line.partition(":")
+        if key.strip() == "Tr":
+            return rest.split()
+    return None
+
+
+def parse_tr(path: Path, numbers: list[str], where: str = "Tr line") -> np.ndarray:
+    """(4,4) Tr (Velodyne -> left camera) from the 12 numbers (3x4, row-major) of a calibration line;
+    DataError naming the file and `where` (the line) unless they are 12 finite numbers."""
+    try:
+        values = np.array([float(tok) for tok in numbers])
+    except ValueError as exc:
+        raise DataError(path, f"unreadable {where} ({exc})") from exc
+    if values.shape != (12,) or not np.isfinite(values).all():
+        raise DataError(path, f"{where} must hold 12 finite numbers, got {values.size}")
+    return geometry.from_kitti_rows(values)[0]
+
+
 def read_calib_tr(path: Path) -> np.ndarray:
     """(4,4) Tr (Velodyne -> left camera) from the `Tr:` line of a KITTI calib.txt."""
     if not path.is_file():
         raise DataError(path, "calib.txt not found (needed for Tr, Velodyne -> camera)")
-    for line in path.read_text().splitlines():
-        key, _, rest = line.partition(":")
-        if key.strip() != "Tr":
-            continue
-        try:
-            values = np.array([float(tok) for tok in rest.split()])
-        except ValueError as exc:
-            raise DataError(path, f"unreadable Tr line ({exc})") from exc
-        if values.shape != (12,) or not np.isfinite(values).all():
-            raise DataError(path, f"Tr line must hold 12 finite numbers, got {values.size}")
-        return geometry.from_kitti_rows(values)[0]
-    raise DataError(path, "no 'Tr:' line (Velodyne -> camera transform)")
+    numbers = tr_numbers(path.read_text().splitlines())
+    if numbers is None:
+        raise DataError(path, "no 'Tr:' line (Velodyne -> camera transform)")
+    return parse_tr(path, numbers)
 
 
 def _sequence_dir(data_dir: Path, sequence: str | None) -> Path:

@@ -15,7 +15,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from slam import geometry
-from slam.datasets.base import Frame, check_points, checked_index, normalise_times
+from slam.datasets.base import Frame, SensorFrameTruth, check_points, checked_index, normalise_times
 from slam.errors import BadScanError, DataError, DependencyError
 
 log = logging.getLogger(__name__)
@@ -99,7 +99,7 @@ def open_bag(path: Path) -> Any:
     return reader
 
 
-class RosbagDataset:
+class RosbagDataset(SensorFrameTruth):
     """PointCloud2 messages of one topic, indexed at construction for random access."""
 
     def __init__(self, data_dir: str | Path, topic: str | None = None):
@@ -166,14 +166,6 @@ class RosbagDataset:
     def stamps(self) -> np.ndarray | None:
         """(N,) header stamps in seconds (ROS time, usually UTC)."""
         return np.array([s for _, s, _ in self._index], dtype=np.float64) / 1e9
-
-    def to_gt_frame(self, poses: np.ndarray) -> np.ndarray:
-        """Identity: bags carry no ground truth of their own."""
-        return np.asarray(poses)
-
-    def from_gt_frame(self, poses: np.ndarray) -> np.ndarray:
-        """Identity, the inverse of to_gt_frame."""
-        return np.asarray(poses)
 
     def close(self) -> None:
         """Close the bag files."""

@@ -12,8 +12,15 @@ import numpy as np
 from slam import geometry
 
 __all__ = ["QueryRecord", "LoopPR", "loop_precision_recall", "precision_recall_from_gaps",
-           "accepted_loop_errors", "count_wrong_loops",
-           "has_eligible_positive"]
+           "accepted_loop_errors", "count_wrong_loops", "within_loop_tolerance",
+           "has_eligible_positive", "WRONG_LOOP_M", "WRONG_LOOP_DEG", "TRUE_RADIUS_M", "FALSE_RADIUS_M"]
+
+# The loop-quality rules, defined here only (metrics.json, the report, the CLI and the benchmarks
+# use and print these): an accepted loop off ground truth by more than WRONG_LOOP_M (m) or
+# WRONG_LOOP_DEG (deg) is wrong; a retrieved match nearer than TRUE_RADIUS_M (m) to its query in
+# ground truth is true, one farther than FALSE_RADIUS_M false, one in between neither.
+WRONG_LOOP_M, WRONG_LOOP_DEG = 1.0, 5.0
+TRUE_RADIUS_M, FALSE_RADIUS_M = 3.0, 20.0
 
 
 @dataclass(frozen=True)
@@ -54,7 +61,7 @@ class LoopPR:
 
 
 def has_eligible_positive(query: int, eligible: Sequence[int], gt_poses: np.ndarray,
-                          true_radius: float = 3.0) -> bool:
+                          true_radius: float = TRUE_RADIUS_M) -> bool:
     """Whether any of the eligible indexes lies within true_radius (m) of query in gt positions."""
     if len(eligible) == 0:
         return False
@@ -63,7 +70,7 @@ def has_eligible_positive(query: int, eligible: Sequence[int], gt_poses: np.ndar
 
 
 def loop_precision_recall(records: Sequence[QueryRecord], gt_poses: np.ndarray,
-                          true_radius: float = 3.0, false_radius: float = 20.0) -> LoopPR:
+                          true_radius: float = TRUE_RADIUS_M, false_radius: float = FALSE_RADIUS_M) -> LoopPR:
     """Sweep the distance threshold over all record distances; F1max and its threshold.
 
     A match is true if its gt distance to the query is < true_radius (m), false if > false_radius,
@@ -78,8 +85,8 @@ def loop_precision_recall(records: Sequence[QueryRecord], gt_poses: np.ndarray,
     return precision_recall_from_gaps(records, gap, true_radius, false_radius)
 
 
-def precision_recall_from_gaps(records: Sequence[QueryRecord], gaps: np.ndarray, true_radius: float = 3.0,
-                               false_radius: float = 20.0) -> LoopPR:
+def precision_recall_from_gaps(records: Sequence[QueryRecord], gaps: np.ndarray, true_radius: float = TRUE_RADIUS_M,
+                               false_radius: float = FALSE_RADIUS_M) -> LoopPR:
     """`loop_precision_recall` with the ground-truth distances already measured: gaps (M,) in m,
     query to match, of the records with a match (match >= 0), in their order (retrieval.csv keeps them)."""
     rec = [r for r in records if r.match >= 0]
@@ -120,23 +127,28 @@ def accepted_loop_errors(loops: Sequence[tuple[int, int, np.ndarray]],
             for q, m, T in loops]
 
 
-def count_wrong_loops(errors: Sequence[tuple[float, float]], max_trans_m: float = 1.0,
-                      max_rot_deg: float = 5.0) -> int:
+def count_wrong_loops(errors: Sequence[tuple[float, float]], max_trans_m: float = WRONG_LOOP_M,
+                      max_rot_deg: float = WRONG_LOOP_DEG) -> int:
     """Number of loops whose error exceeds max_trans_m (m) or max_rot_deg (deg)."""
     return sum(1 for t, r in errors if t > max_trans_m or r > max_rot_deg)
 
 
+def within_loop_tolerance(error_m: float, error_deg: float) -> bool:
+    """Whether a pose error (m, deg) is within the wrong-loop rule: not over WRONG_LOOP_M nor WRONG_LOOP_DEG."""
+    return error_m <= WRONG_LOOP_M and error_deg <= WRONG_LOOP_DEG
+
+
 def revisit_coverage(kf_scans: Sequence[int], gt_poses: np.ndarray, closed_queries: Sequence[int],
-                     min_gap_scans: int, radius: float = 3.0, reverse_deg: float = 150.0,
+                     min_gap_scans: int, radius: float = TRUE_RADIUS_M, reverse_deg: float = 150.0,
                      max_keyframes: int = 25) -> dict:
     """Which revisits got a loop. A keyframe revisits when an older keyframe (more than
-    min_gap_scans before it) lies within `radius` of it in ground truth: reverse when the nearest
-    one faces the other way (relative yaw over reverse_deg), same when under 180 - reverse_deg,
-    turned in between. Consecutive revisiting keyframes of one kind, along one earlier passage
-    (the nearest older keyframe moves on by under min_gap_scans), form one revisit, cut every
-    max_keyframes keyframes (one street, about 50 m at 2 m keyframes). A revisit is closed when one of
-    `closed_queries` (query scans of accepted loops) is among its keyframes. Returns per kind:
-    revisits, closed, and the open ones' first and last keyframe scans."""
+    min_gap_scans before it) lies within `radius` (default: the true radius) of it in ground truth:
+    reverse when the nearest one faces the other way (relative yaw over reverse_deg), same when under
+    180 - reverse_deg, turned in between. Consecutive revisiting keyframes of one kind, along one
+    earlier passage (the nearest older keyframe moves on by under min_gap_scans), form one revisit,
+    cut every max_keyframes keyframes (one street, about 50 m at 2 m keyframes). A revisit is closed
+    when one of `closed_queries` (query scans of accepted loops) is among its keyframes. Returns per
+    kind: revisits, closed, and the open ones' first and last keyframe scans."""
     ks = np.asarray(kf_scans, dtype=int)
     pos = gt_poses[ks, :3, 3]
     yaw = np.array([geometry.yaw_of(gt_poses[k]) for k in ks])

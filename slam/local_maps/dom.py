@@ -8,7 +8,8 @@ Model (all parameters in `DomConfig`):
   per scan; every stored leaf that a ray of the scan passed through gains `log_odds_miss`
   (negative); log-odds are clamped to [clamp_min, clamp_max].
 - Free space is found projectively. The scan is binned into a range image (elevation x azimuth
-  pixels) holding the nearest return per pixel; a leaf whose centre falls in a pixel, nearer than
+  pixels, in the convention of loopclosure.semantics.range_image; see `RangeImage`) holding the
+  nearest return per pixel; a leaf whose centre falls in a pixel, nearer than
   that pixel's nearest return R by more than `free_margin_m + free_margin_fraction * R`, was
   crossed by the rays of that pixel and nothing in it reflected. This gives, for the leaves we
   store, the set ray traversal would give (up to pixel resolution), at the cost of one projection
@@ -41,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from loopclosure.semantics.attributes import UNKNOWN
+from loopclosure.semantics.range_image import image_coordinates
 
 NUM_ATTRIBUTES = UNKNOWN + 1
 # per-leaf storage: integer key, log-odds / scale, mean of its points, hits (capped), live, last hit scan
@@ -66,7 +68,14 @@ class DomExport:
 
 
 class RangeImage:
-    """Nearest return per (elevation, azimuth) pixel of one scan in its sensor frame."""
+    """Nearest return per (elevation, azimuth) pixel of one scan in its sensor frame.
+
+    rows x cols pixels over the scan's own elevation span [el_min, el_max] and 360 degrees, laid out
+    as the segmenter's range image (loopclosure.semantics.range_image.image_coordinates): row 0 at the
+    top, column 0 looking backwards, azimuth decreasing to the right. Unlike it, directions outside
+    the span lie outside the image (unknown), and the bins are measured from the opposite edges, from
+    el_min up and from azimuth -pi on (as the DOM always has, so its maps are unchanged): see `pixels`.
+    """
 
     def __init__(self, points: np.ndarray, rows: int, cols: int):
         self.rows, self.cols = rows, cols
@@ -88,14 +97,21 @@ class RangeImage:
         self.image = image.reshape(-1)
 
     def pixels(self, el: np.ndarray, az: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Flat pixel index (K,) of directions (elevation, azimuth) and whether it lies in the image."""
+        """Flat pixel index (K,) of directions (elevation, azimuth; float32 rad) and whether it lies in
+        the image.
+
+        The explicit flip: `image_coordinates` of the mirrored directions (-el, -az) from the top
+        -el_min measures each direction from the bottom edge (el - el_min) and from azimuth -pi
+        (az + pi), exactly (negating is exact in floating point), so the bins are the DOM's own; bin
+        (i, j) counted that way is pixel (rows-1-i, cols-1-j) of the convention. The topmost return
+        falls in the top row, and azimuth pi in the first column (bins are clamped, not wrapped).
+        """
         span = max(self.el_max - self.el_min, 1e-6)
-        row = ((el - np.float32(self.el_min)) * np.float32(self.rows / span)).astype(np.int32)
+        up, right = image_coordinates(-el, -az, -self.el_min, self.rows / span, self.cols)
         ok = (el >= self.el_min) & (el <= self.el_max)
-        row = np.minimum(row, self.rows - 1)  # the topmost return lands on the last row
-        col = np.minimum(((az + np.float32(np.pi)) * np.float32(self.cols / (2 * np.pi))).astype(np.int32),
-                         self.cols - 1)
-        return row * self.cols + col, ok
+        i = np.minimum(up.astype(np.int32), self.rows - 1)
+        j = np.minimum(right.astype(np.int32), self.cols - 1)
+        return (self.rows - 1 - i) * self.cols + (self.cols - 1 - j), ok
 
     def nearest(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(range of each point (K,) given by its sensor-frame coordinates, nearest return in its
@@ -124,15 +140,16 @@ class DynamicOccupancyMap:
     """Log-odds leaves around the robot. `update` once per scan, `export` for a keyframe.
 
     leaf_size, extent_m, height_min_m, height_max_m: the grid (m). The remaining arguments are the
-    model's (see the module docstring); `DomConfig` documents and validates them.
+    model's (see the module docstring). `DomConfig` documents and validates them and is the one place
+    of their defaults, so they have none here: `DynamicOccupancyMap(**DomConfig().model_dump())`.
+    compact_fraction: storage is compacted when this share of the slots are dead.
     """
 
-    def __init__(self, leaf_size: float = 0.3, extent_m: float = 70.0, height_min_m: float = -6.0,
-                 height_max_m: float = 13.0, log_odds_hit: float = 0.85, log_odds_miss: float = -0.4,
-                 clamp_min: float = -2.0, clamp_max: float = 3.5, occupancy_threshold: float = 0.5,
-                 prune_log_odds: float = 0.05, max_retain: float = 0.98, sigma_ref_m: float = 1.0,
-                 free_margin_m: float = 0.5, free_margin_fraction: float = 0.1, image_rows: int = 64,
-                 image_cols: int = 512, max_points: int | None = 30000, compact_fraction: float = 0.25):
+    def __init__(self, *, leaf_size: float, extent_m: float, height_min_m: float, height_max_m: float,
+                 log_odds_hit: float, log_odds_miss: float, clamp_min: float, clamp_max: float,
+                 occupancy_threshold: float, prune_log_odds: float, max_retain: float, sigma_ref_m: float,
+                 free_margin_m: float, free_margin_fraction: float, image_rows: int, image_cols: int,
+                 max_points: int | None, compact_fraction: float = 0.25):
         self.leaf = float(leaf_size)
         self.l_hit, self.l_miss = log_odds_hit, log_odds_miss
         self.clamp = (clamp_min, clamp_max)

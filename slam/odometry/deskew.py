@@ -44,7 +44,7 @@ def to_mid_sweep(points: np.ndarray, timestamps: np.ndarray, delta: np.ndarray) 
 
     KISS-ICP's `Preprocessor` moves every point by exp((t - 1) log(delta)) (times normalised to
     [0, 1]), one Sophus exponential per point; the same map in closed form over numpy columns
-    (`geometry.exp_points`) is ~4x faster (12 ms for a 120k-point sweep on one core) and agrees
+    (`geometry.exp_points`: one vectorised pass, not an exponential per point) and agrees
     with it to 1e-9 m (tests/test_odometry.py::test_deskew_is_kiss_icps)."""
     if len(timestamps) == 0 or not np.ptp(timestamps) > 0:
         return points

@@ -91,9 +91,8 @@ class VgicpOdometry:
     is given), and a local map updated with each registered scan. What differs is the
     registration: VGICP (small_gicp) against a Gaussian voxel map looks up one voxel per source
     point and its Gauss-Newton steps converge in a few iterations, where KISS-ICP's
-    point-to-point ICP searches 27 voxels of up to 20 points for every source point, for ~15
-    iterations. Measured on 8 synthetic worlds: 1.5-3x faster, the same or lower drift
-    (`python -m slam.bench.odometry_kinds`).
+    point-to-point ICP searches 27 voxels of up to 20 points for every source point, for many
+    more iterations. Speed and drift of both: `python -m slam.bench.odometry_kinds` (docs/results.md).
 
     voxel_size: source downsampling and map voxel (m); map voxels not seen for `map_horizon`
     scans are dropped.

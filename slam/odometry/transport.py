@@ -1,9 +1,9 @@
 """Scans handed to the odometry worker through shared memory instead of the pipe.
 
 A scan sent down a `multiprocessing` pipe is pickled (copied twice), written in pipe-sized chunks
-and unpickled: ~10 ms of the sender's CPU and ~3.5 ms of the receiver's for a 110k-point scan
-(float64 points and times, 3.5 MB), measured on this project's 2-core machines. Copied into a
-shared-memory slot it costs the sender ~0.3 ms, and the worker reads it in place; only the slot's
+and unpickled, costing both processes CPU time that the back-end and the odometry need (figures
+in docs/results.md, "Speed and scale"). Copied into a shared-memory slot it costs the sender one
+copy, and the worker reads it in place; only the slot's
 name and the arrays' layout go down the pipe.
 
 `SharedSlots` (the back-end's side) keeps one slot per scan in flight and reuses a slot once its

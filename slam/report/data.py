@@ -30,7 +30,8 @@ PLOTS = {"trajectory": "plot_trajectory.png", "error": "plot_error_distance.png"
 def write_retrieval(path: Path, queries, keyframe_scans: np.ndarray, gt: np.ndarray | None) -> None:
     """retrieval.csv: one row per keyframe query (slam.loop_closer.RetrievalRecord: scan indices,
     match -1 when nothing was eligible). With ground truth gt (N,4,4, any one frame), also whether
-    an eligible keyframe lay within 3 m, and the query-match distance in m (the loop PR inputs)."""
+    an eligible keyframe lay within the true radius (slam.evaluation.loops.TRUE_RADIUS_M), and the
+    query-match distance in m (the loop PR inputs)."""
     kf = np.asarray(keyframe_scans, dtype=int)
     with open(path, "w", newline="") as f:
         out = csv.writer(f)

@@ -11,6 +11,7 @@ import logging
 from datetime import datetime
 from pathlib import Path
 
+from slam.evaluation.loops import WRONG_LOOP_DEG, WRONG_LOOP_M
 from slam.report.data import PLOTS, RunFiles, load_run, write_plots
 
 logger = logging.getLogger(__name__)
@@ -34,7 +35,8 @@ METRIC_ROWS = [
     ("KITTI t_err after, %", ("trajectory", "after", "kitti_t_err_pct"), "{:.2f}"),
     ("ground-truth path, m", ("trajectory", "gt_path_length_m"), "{:.0f}"),
     ("loops verified", ("loops", "verified"), "{}"), ("loops accepted", ("loops", "accepted"), "{}"),
-    ("loops rejected", ("loops", "rejected"), "{}"), ("wrong loops (> 1 m / 5 deg)", ("loops", "wrong"), "{}"),
+    ("loops rejected", ("loops", "rejected"), "{}"),
+    (f"wrong loops (> {WRONG_LOOP_M:g} m / {WRONG_LOOP_DEG:g} deg)", ("loops", "wrong"), "{}"),
     ("retrieval F1max", ("loops", "retrieval", "f1_max"), "{:.3f}"),
     ("retrieval precision at F1max", ("loops", "retrieval", "precision_at_f1_max"), "{:.3f}"),
     ("retrieval recall at F1max", ("loops", "retrieval", "recall_at_f1_max"), "{:.3f}"),

@@ -5,12 +5,14 @@ import numpy as np
 
 from slam.datasets.base import Dataset
 from slam.evaluation.trajectory import evaluate_trajectories
-from slam.evaluation.loops import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
-                               loop_precision_recall, revisit_coverage)
+from slam.evaluation.loops import (FALSE_RADIUS_M, TRUE_RADIUS_M, WRONG_LOOP_DEG, WRONG_LOOP_M, QueryRecord,
+                                   accepted_loop_errors, count_wrong_loops, has_eligible_positive,
+                                   loop_precision_recall, revisit_coverage)
 
 LOOP_PROTOCOL = ("retrieval: top-1 of each keyframe query over keyframes older than the exclusion "
-                 "window; true within 3 m of ground truth, false beyond 20 m, threshold swept on the "
-                 "descriptor distance; a wrong loop is an accepted loop off ground truth by > 1 m or > 5 deg")
+                 f"window; true within {TRUE_RADIUS_M:g} m of ground truth, false beyond {FALSE_RADIUS_M:g} m, "
+                 "threshold swept on the descriptor distance; a wrong loop is an accepted loop off ground truth "
+                 f"by > {WRONG_LOOP_M:g} m or > {WRONG_LOOP_DEG:g} deg")
 
 
 def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarray,

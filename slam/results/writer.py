@@ -1,4 +1,4 @@
-"""The results folder of a run, written as the run goes (DESIGN.md output contract)."""
+"""The results folder of a run, written as the run goes (docs/design.md, "Output contracts")."""
 from __future__ import annotations
 
 import csv

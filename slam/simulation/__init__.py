@@ -10,6 +10,7 @@ defaults (WORLD_PRESETS) for the fields not given.
 from __future__ import annotations
 
 import logging
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable
 
@@ -45,18 +46,17 @@ def simulate(output_dir: Path, seed: int = 0, *, num_scans: int | None = None, p
     writer.begin(stamps, route.pose_at(stamps))
     lidar, presence = Lidar(params), route.car_presence(world, params, seed)
     traffic = RouteTraffic(route, params, seed) if params.traffic_cars else None
-    scene, scene_epoch = None, -1
-    for k in range(n):
-        if not writer.has_scan(k):
-            epoch = route.epoch_of(stamps[k])
-            if epoch != scene_epoch:  # the parked cars changed: rebuild the scene (cheap)
-                scene, scene_epoch = LabelledScene([world.static, world.cars(presence[epoch])]), epoch
-            cast_into = scene if traffic is None else with_traffic(scene, traffic.slots(stamps[k]))
-            writer.write_scan(k, lidar.scan(cast_into, route.pose_at, stamps[k], np.random.default_rng([seed, 1, k])))
-        if progress is not None:
-            progress(k + 1, n)
-    writer.finish()
-    return writer.sequence_dir
+
+    @lru_cache(maxsize=1)  # the parked cars change with the epoch: the scene is rebuilt then (cheap)
+    def parked(epoch: int) -> LabelledScene:
+        return LabelledScene([world.static, world.cars(presence[epoch])])
+
+    def cast(k: int):
+        scene = parked(route.epoch_of(stamps[k]))
+        cast_into = scene if traffic is None else with_traffic(scene, traffic.slots(stamps[k]))
+        return lidar.scan(cast_into, route.pose_at, stamps[k], np.random.default_rng([seed, 1, k]))
+
+    return writer.write_scans(cast, progress)
 
 
 __all__ = ["SimParams", "WORLD_PRESETS", "WorldKind", "simulate"]

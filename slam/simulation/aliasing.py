@@ -26,7 +26,7 @@ import numpy as np
 
 from slam.simulation.ground import StreetGrid, Terrain, add_ground, street_dist
 from slam.simulation.mesh import BUILDING, PARKING, POLE, ROAD, TERRAIN, MeshBuilder
-from slam.simulation.town import World, _GridLot, add_margin_trees, furnish_side, street_sides
+from slam.simulation.town import World, _GridLot, add_margin_trees, furnish_side, lot_spans, street_sides
 
 if TYPE_CHECKING:
     from slam.simulation.params import SimParams
@@ -67,14 +67,8 @@ def _repeated(p: SimParams, seed: int) -> World:
     # lot spans once (block-local), lot contents from one stream per lot index, shared by every block
     inset = grid.road_half + grid.sidewalk
     a0, a1, b0, b1 = inset, pitch - inset, inset, pitch - inset
-    layout, lots = np.random.default_rng([seed, 5]), []
-    for side in (0, 1):
-        cut = a0
-        while a1 - cut > 6.0:
-            w = layout.uniform(p.lot_min_m, p.lot_max_m)
-            w = a1 - cut if a1 - cut - w < 6.0 else w
-            lots.append((side, cut, cut + w))
-            cut += w
+    layout = np.random.default_rng([seed, 5])
+    lots = [(side, *span) for side in (0, 1) for span in lot_spans(layout, p, a0, a1)]
     for i in range(p.blocks_x):
         for j in range(p.blocks_y):
             X, Y = grid.xs[i], grid.ys[j]

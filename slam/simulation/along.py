@@ -28,7 +28,8 @@ from slam import geometry
 from slam.errors import DataError
 from slam.simulation.ground import Terrain
 from slam.simulation.mesh import ROAD, SIDEWALK, TERRAIN, Mesh, MeshBuilder
-from slam.simulation.town import Lot, add_sign, add_street_light, add_tree, draw_parked_car
+from slam.simulation.town import (LIGHT_ARM_M, LIGHT_M, PARKED_CAR_M, SIGN_M, TREE_SIDEWALK_FRACTION, Lot, add_sign,
+                                   add_street_light, add_tree, furnish_sidewalk)
 from slam.simulation.world import World
 
 if TYPE_CHECKING:
@@ -333,30 +334,27 @@ class _Placer:
             s0 = s1
 
     def sidewalk(self, s0: float, s1: float, side: float) -> None:
-        """One side of the stretch [s0, s1] of arc length (m), furnished as a sidewalk of the town."""
-        p, rng, b, rh, length = self.p, self.rng, self.b, self.rh, s1 - s0
-        a = rng.uniform(2.0, p.pole_spacing_m)
-        while a < length - 2.0:
-            self.place(s0 + a, side, rh + 0.4, LIGHT, 0.6 * p.pole_spacing_m, lambda sp: add_street_light(
-                b, rng, sp.base, tuple(sp.c + (rh - 0.4) * sp.n), float(np.arctan2(sp.n[1], sp.n[0]))))
-            a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
-        for a in (1.0, length - 1.0):
-            if rng.random() < p.sign_probability:
-                self.place(s0 + a, side, rh + 0.3, SIGN_BIT, 8.0, lambda sp: add_sign(b, rng, sp.base, sp.heading))
-        if rng.random() < p.street_tree_probability:
-            a = rng.uniform(3.0, 8.0)
-            while a < length - 3.0:
-                self.place(s0 + a, side, rh + 0.65 * p.sidewalk_width_m, TREE, 5.0,
-                           lambda sp: add_tree(b, self.g, rng, *sp.xy))
-                a += rng.uniform(7.0, 14.0)
-        if rng.random() < p.parking_side_probability:
-            a = rng.uniform(6.0, 10.0)
-            while a < length - 6.0:
-                car_len, car_w, yaw = draw_parked_car(rng, 0.0)
-                sp = self.spot(s0 + a + car_len / 2, side, rh - 1.1)
-                if sp is not None:
-                    self.park(sp, car_len, car_w, yaw + sp.heading)
-                a += car_len + rng.uniform(0.8, 2.5)
+        """One side of the stretch [s0, s1] of arc length (m), furnished as a sidewalk of the town
+        (town.furnish_sidewalk), each piece only where it stays clear of the others of its kind."""
+        p, rng, b, rh = self.p, self.rng, self.b, self.rh
+
+        def light(a: float) -> None:
+            self.place(s0 + a, side, rh + LIGHT_M, LIGHT, 0.6 * p.pole_spacing_m, lambda sp: add_street_light(
+                b, rng, sp.base, tuple(sp.c + (rh + LIGHT_ARM_M) * sp.n), float(np.arctan2(sp.n[1], sp.n[0]))))
+
+        def sign(a: float) -> None:
+            self.place(s0 + a, side, rh + SIGN_M, SIGN_BIT, 8.0, lambda sp: add_sign(b, rng, sp.base, sp.heading))
+
+        def tree(a: float) -> None:
+            self.place(s0 + a, side, rh + TREE_SIDEWALK_FRACTION * p.sidewalk_width_m, TREE, 5.0,
+                       lambda sp: add_tree(b, self.g, rng, *sp.xy))
+
+        def car(a: float, car_len: float, car_w: float, yaw: float) -> None:
+            sp = self.spot(s0 + a + car_len / 2, side, rh + PARKED_CAR_M)
+            if sp is not None:
+                self.park(sp, car_len, car_w, yaw + sp.heading)
+
+        furnish_sidewalk(rng, p, s1 - s0, 0.0, light, sign, tree, car)
 
     def park(self, sp: _Spot, length: float, width: float, yaw: float) -> None:
         """A car slot at the spot if its footprint keeps to the edge of this street's road (clear of every
@@ -476,27 +474,23 @@ def simulate_along(output_dir: Path, poses_cam: np.ndarray, tr: np.ndarray, seed
     write_kitti(writer.root / "poses" / "00_render.txt", velo_to_cam_poses(render[:n], tr))
     present = np.random.default_rng([seed, 3]).random(len(world.car_slots)) < p.car_occupancy
     scene, lidar, pose_at = LabelledScene([world.static, world.cars(present)]), Lidar(p), pose_track(stamps, render)
-    for k in range(n):
-        if not writer.has_scan(k):
-            writer.write_scan(k, lidar.scan(scene, pose_at, stamps[k], np.random.default_rng([seed, 1, k])))
-        if progress is not None:
-            progress(k + 1, n)
-    writer.finish()
-    return writer.sequence_dir
+    return writer.write_scans(lambda k: lidar.scan(scene, pose_at, stamps[k], np.random.default_rng([seed, 1, k])),
+                              progress)
 
 
 def read_tr(path: Path, sequence: str | None = None) -> np.ndarray:
     """(4,4) Tr, Velodyne -> left camera, from a KITTI calib.txt (its `Tr:` line) or from a table of
     lines `SEQ r11 r12 ... r34` (3x4 row-major; '#' comments), taking the line of `sequence` (e.g. "08";
-    needed when the table has several lines)."""
-    from slam.datasets.kitti import read_calib_tr
+    needed when the table has several lines). Both are read by slam.datasets.kitti's parser."""
+    from slam.datasets.kitti import parse_tr, tr_numbers
 
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "calibration file not found")
     lines = path.read_text().splitlines()
-    if any(line.partition(":")[0].strip() == "Tr" for line in lines):
-        return _rigid(path, read_calib_tr(path))
+    numbers = tr_numbers(lines)
+    if numbers is not None:
+        return _rigid(path, parse_tr(path, numbers))
     table = {}
     for lineno, line in enumerate(lines, start=1):
         fields = line.split()
@@ -504,16 +498,13 @@ def read_tr(path: Path, sequence: str | None = None) -> np.ndarray:
             continue
         if len(fields) != 13:
             raise DataError(path, f"line {lineno}: expected a sequence id and 12 numbers, got {len(fields)} fields")
-        try:
-            table[fields[0].zfill(2)] = np.array([float(v) for v in fields[1:]])
-        except ValueError:
-            raise DataError(path, f"line {lineno}: non-numeric value in {line.strip()!r}") from None
+        table[fields[0].zfill(2)] = parse_tr(path, fields[1:], f"line {lineno}")
     if not table:
         raise DataError(path, "no 'Tr:' line and no 'SEQ r11 ... r34' lines")
     key = next(iter(table)) if sequence is None and len(table) == 1 else str(sequence).zfill(2)
     if key not in table:
         raise DataError(path, f"no Tr for sequence {sequence!r}; it has {', '.join(table)}")
-    return _rigid(path, geometry.from_kitti_rows(table[key])[0])
+    return _rigid(path, table[key])
 
 
 def _rigid(path: Path, T: np.ndarray) -> np.ndarray:

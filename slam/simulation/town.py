@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Callable, Iterator, Protocol
 
 import numpy as np
 
@@ -40,12 +40,20 @@ def add_buildings(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimPara
             along_x = (x1 - x0) >= (y1 - y0)
             a0, a1, b0, b1 = (x0, x1, y0, y1) if along_x else (y0, y1, x0, x1)
             for side in (0, 1):
-                cut = a0
-                while a1 - cut > 6.0:
-                    w = rng.uniform(p.lot_min_m, p.lot_max_m)
-                    w = a1 - cut if a1 - cut - w < 6.0 else w
-                    _GridLot(b, terrain, p, rng, (cut, cut + w), (b0, b1), side, along_x).fill()
-                    cut += w
+                for span in lot_spans(rng, p, a0, a1):
+                    _GridLot(b, terrain, p, rng, span, (b0, b1), side, along_x).fill()
+
+
+def lot_spans(rng: np.random.Generator, p: SimParams, a0: float, a1: float) -> Iterator[tuple[float, float]]:
+    """A row of lots along [a0, a1] (m): (start, end) of each, lot_min_m to lot_max_m wide, the last one
+    widened to the end when less than 6 m would be left. Drawn lazily: the caller may draw from rng
+    between lots (the town fills each before the next is drawn)."""
+    cut = a0
+    while a1 - cut > 6.0:
+        w = rng.uniform(p.lot_min_m, p.lot_max_m)
+        w = a1 - cut if a1 - cut - w < 6.0 else w
+        yield cut, cut + w
+        cut += w
 
 
 class Lot:
@@ -163,6 +171,39 @@ def street_sides(grid: StreetGrid):
                     yield axis, sgn, o, u, sgn * u[::-1], hi - lo - 2 * inset
 
 
+# Where sidewalk furniture stands, m from the road's edge (outward): street lights (their arm reaching
+# back over the road to LIGHT_ARM_M), signs, street trees (this fraction of the sidewalk's width) and
+# parked cars' centres (on the road).
+LIGHT_M, LIGHT_ARM_M, SIGN_M, TREE_SIDEWALK_FRACTION, PARKED_CAR_M = 0.4, -0.4, 0.3, 0.65, -1.1
+
+
+def furnish_sidewalk(rng: np.random.Generator, p: SimParams, length: float, heading: float,
+                     light: Callable[[float], None], sign: Callable[[float], None], tree: Callable[[float], None],
+                     car: Callable[[float, float, float, float], None]) -> None:
+    """The street furniture of one sidewalk `length` m long, the town's rules (every world's): calls
+    light(a), sign(a) and tree(a) for one at a m along it, and car(a, length, width, yaw) for a parked
+    car from a (m) on, its yaw drawn about `heading` (rad). The callbacks place them (and may draw from
+    rng); the draws of the rules come between them in one fixed order."""
+    a = rng.uniform(2.0, p.pole_spacing_m)
+    while a < length - 2.0:
+        light(a)
+        a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
+    for a in (1.0, length - 1.0):
+        if rng.random() < p.sign_probability:
+            sign(a)
+    if rng.random() < p.street_tree_probability:
+        a = rng.uniform(3.0, 8.0)
+        while a < length - 3.0:
+            tree(a)
+            a += rng.uniform(7.0, 14.0)
+    if rng.random() < p.parking_side_probability:
+        a = rng.uniform(6.0, 10.0)
+        while a < length - 6.0:
+            car_len, car_w, yaw = draw_parked_car(rng, heading)
+            car(a, car_len, car_w, yaw)
+            a += car_len + rng.uniform(0.8, 2.5)
+
+
 def furnish_side(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams, rng: np.random.Generator,
                  o: np.ndarray, u: np.ndarray, n: np.ndarray, length: float, slots: list) -> None:
     """Street lights, signs, street trees and parked-car slots (appended to slots) along one sidewalk segment."""
@@ -172,24 +213,19 @@ def furnish_side(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParam
         x, y = o + a * u + lat * n
         return x, y, float(terrain.height(x, y))
 
-    a = rng.uniform(2.0, p.pole_spacing_m)
-    while a < length - 2.0:
-        add_street_light(b, rng, at(a, rh + 0.4), at(a, rh - 0.4)[:2], np.arctan2(n[1], n[0]))
-        a += p.pole_spacing_m * rng.uniform(0.7, 1.3)
-    for a in (1.0, length - 1.0):
-        if rng.random() < p.sign_probability:
-            add_sign(b, rng, at(a, rh + 0.3), np.arctan2(u[1], u[0]))
-    if rng.random() < p.street_tree_probability:
-        a = rng.uniform(3.0, 8.0)
-        while a < length - 3.0:
-            add_tree(b, terrain, rng, *at(a, rh + 0.65 * grid.sidewalk)[:2])
-            a += rng.uniform(7.0, 14.0)
-    if rng.random() < p.parking_side_probability:
-        a = rng.uniform(6.0, 10.0)
-        while a < length - 6.0:
-            car_len, car_w, yaw = draw_parked_car(rng, np.arctan2(u[1], u[0]))
-            slots.append((*at(a + car_len / 2, rh - 1.1), yaw, car_len, car_w))
-            a += car_len + rng.uniform(0.8, 2.5)
+    def light(a: float) -> None:
+        add_street_light(b, rng, at(a, rh + LIGHT_M), at(a, rh + LIGHT_ARM_M)[:2], np.arctan2(n[1], n[0]))
+
+    def sign(a: float) -> None:
+        add_sign(b, rng, at(a, rh + SIGN_M), np.arctan2(u[1], u[0]))
+
+    def tree(a: float) -> None:
+        add_tree(b, terrain, rng, *at(a, rh + TREE_SIDEWALK_FRACTION * grid.sidewalk)[:2])
+
+    def car(a: float, car_len: float, car_w: float, yaw: float) -> None:
+        slots.append((*at(a + car_len / 2, rh + PARKED_CAR_M), yaw, car_len, car_w))
+
+    furnish_sidewalk(rng, p, length, np.arctan2(u[1], u[0]), light, sign, tree, car)
 
 
 def add_street_furniture(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,

@@ -13,7 +13,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -122,3 +122,14 @@ class KittiWriter:
     def finish(self) -> None:
         self._write_manifest(complete=True)
         log.info("wrote %d synthetic scans to %s", self.n, self.sequence_dir)
+
+    def write_scans(self, cast: Callable[[int], Scan], progress: Callable[[int, int], None] | None = None) -> Path:
+        """Every scan k < n not on disk yet, cast(k), then `finish`; progress(done, n) after each scan
+        (those kept from an interrupted run too). Returns the sequence folder."""
+        for k in range(self.n):
+            if not self.has_scan(k):
+                self.write_scan(k, cast(k))
+            if progress is not None:
+                progress(k + 1, self.n)
+        self.finish()
+        return self.sequence_dir

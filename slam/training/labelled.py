@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from slam import geometry
+from slam.datasets.kitti import read_bin, read_calib_tr
+from slam.datasets.poses_io import read_kitti_poses
 
 
 @dataclass
@@ -28,18 +30,16 @@ class LabelledSequence:
     def __init__(self, sequence_dir: Path):
         self.dir = Path(sequence_dir)
         self.scans = sorted((self.dir / "velodyne").glob("*.bin"))
-        poses_file = self.dir.parent.parent / "poses" / f"{self.dir.name}.txt"
-        rows = np.loadtxt(poses_file, ndmin=2)
-        Tr = _read_tr(self.dir / "calib.txt")
-        # T_velo = Tr^-1 T_cam Tr (DESIGN.md, frames)
-        self.poses = geometry.change_frame(geometry.from_kitti_rows(rows), Tr)[: len(self.scans)]
+        T_cam = read_kitti_poses(self.dir.parent.parent / "poses" / f"{self.dir.name}.txt")
+        # T_velo = Tr^-1 T_cam Tr (docs/design.md, "Frames and conventions")
+        self.poses = geometry.change_frame(T_cam, read_calib_tr(self.dir / "calib.txt"))[: len(self.scans)]
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.scans)
 
     def scan(self, k: int) -> LabelledCloud:
-        pts = np.fromfile(self.scans[k], dtype=np.float32).reshape(-1, 4)[:, :3]
+        pts = read_bin(self.scans[k])[:, :3]
         lab = np.fromfile(self.dir / "labels" / f"{self.scans[k].stem}.label", dtype=np.uint32)
         return LabelledCloud(pts, lab)
 
@@ -69,9 +69,3 @@ class LabelledSequence:
             self._cache[key] = (pts, lab)
         return self._cache[key]
 
-
-def _read_tr(calib: Path) -> np.ndarray:
-    for line in calib.read_text().splitlines():
-        if line.startswith("Tr:"):
-            return np.vstack([np.array(line.split()[1:], dtype=np.float64).reshape(3, 4), [0, 0, 0, 1]])
-    raise ValueError(f"{calib}: no Tr line")

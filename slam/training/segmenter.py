@@ -6,8 +6,7 @@ Simulates short sequences (seeds 500-504: never the evaluation seeds 0, 1 or >= 
 into range images of single scans and of local-map-like clouds (3-5 and 8-20 consecutive scans
 merged with the ground-truth poses, voxelised at 0.3 m, cropped at 60 m, as `slam.local_maps.builders`
 builds them), and trains `RangeUNet` with class-balanced cross-entropy on random azimuth crops,
-turns and mirror images. Seeded; 10 minutes on one thread of a busy 2-core machine (1 min of
-simulation and range images, 9 min for 3000 steps).
+turns and mirror images. Seeded; one thread by default (the time it takes: docs/results.md).
 """
 from __future__ import annotations
 
