@@ -127,8 +127,10 @@ class FastHistogramConfig(Section):
 
 class PseMatchConfig(Section):
     weights: str = Field("default", description="weights file, or 'default' for the ones shipped in the package")
-    segmenter: Literal["auto", "labels", "geometric", "learned"] = Field(
-        "auto", description="point attributes: auto = dataset labels when present, else geometric")
+    segmenter: Literal["geometric", "learned", "labels"] = Field(
+        "geometric", description="point attributes: geometric (sees points only), learned (a range-image network, "
+        "points only), or labels: the dataset's SemanticKITTI labels, an oracle that real scans do not have "
+        "(metrics.json, the report and the summary say so when it is used)")
     threads: int | None = Field(1, ge=1, description="torch CPU threads for inference")
     min_points: int = Field(100, ge=1, description="maps with fewer static points get an empty description")
 

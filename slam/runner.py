@@ -38,11 +38,25 @@ class RunSummary:
     metrics: dict
 
 
-def _stamps(dataset: Dataset, rate_hz: float) -> np.ndarray:
+def _stamps(dataset: Dataset, config: SlamConfig) -> np.ndarray:
+    """The scans' stamps (s): the reader's, else one every 1 / data.scan_rate_hz (said in the log)."""
     stamps = dataset.stamps()
     if stamps is None or len(stamps) != len(dataset):
-        return np.arange(len(dataset)) / rate_hz
-    return np.asarray(stamps, dtype=float)
+        rate = config.data.scan_rate_hz
+        logger.warning("%s: no scan stamps (e.g. a times.txt); assuming %g Hz (data.scan_rate_hz)", dataset.name, rate)
+        stamps = np.arange(len(dataset)) / rate
+    stamps = np.asarray(stamps, dtype=float)
+    _check_exclusion(stamps, config, dataset.name)
+    return stamps
+
+
+def _check_exclusion(stamps: np.ndarray, config: SlamConfig, name: str) -> None:
+    """Say so when the loop search's exclusion window covers most of the run: no revisit can be found then."""
+    lc = config.loop_closure
+    span = float(stamps[-1] - stamps[0]) if len(stamps) > 1 else 0.0
+    if lc.enabled and span > 0 and lc.exclusion_seconds > 0.5 * span:
+        logger.warning("%s: the run lasts %.1f s and loop_closure.exclusion_seconds is %g s: only keyframes more "
+                       "than that apart can close a loop (lower it for a short run)", name, span, lc.exclusion_seconds)
 
 
 def _anchored(odometry):
@@ -240,7 +254,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     if done is None:
         (folder / "config.yaml").write_text(dump_config(config))
     writer = ResultsWriter(folder, dataset.to_gt_frame, anchor, resume=done is not None)
-    stamps = _stamps(dataset, config.data.scan_rate_hz)
+    stamps = _stamps(dataset, config)
     show = get_viewer(config.viewer, viewer, save_rrd)  # chosen once: NullViewer unless asked for
     show.start(None if gt is None else geometry.inv(gt[0]) @ gt)
     run = _Run(dataset, pipeline, writer, stamps, config, odometry, show)

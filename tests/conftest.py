@@ -1,10 +1,9 @@
 """Shared fixtures: the real KITTI 00 frames laid out as a KITTI sequence (skipped when absent)."""
-import os
 from pathlib import Path
 
 import pytest
 
-REAL = Path(os.environ.get("PSE_SLAM_REAL_DATA", Path(__file__).resolve().parents[2] / "shared/data/real"))
+from slam.bench.real_data import REAL_DATA as REAL
 KITTI00_FRAMES = (0, 1, 2, 3, 4, 5, 15)
 
 

@@ -278,6 +278,24 @@ def test_folder_bin_pcd_ply(tmp_path: Path) -> None:
         ds[4]
 
 
+def test_folder_stamps_from_times_txt_in_or_beside_the_scans(tmp_path: Path) -> None:
+    # a keyframe folder as SC-A-LOAM / FAST_LIO_SLAM save it: DIR/Scans/*.bin, DIR/times.txt
+    scans = tmp_path / "Scans"
+    scans.mkdir()
+    for i in range(3):
+        write_bin(scans / f"{i:06d}.bin", RNG.normal(size=(30, 3)).astype(np.float32))
+    assert get_dataset("folder", scans).stamps() is None
+    (tmp_path / "times.txt").write_text("1577836980.0991046\n1577836987.3982084\n1577836987.7998054\n")
+    ds = get_dataset("folder", scans)
+    np.testing.assert_allclose(ds.stamps(), [1577836980.0991046, 1577836987.3982084, 1577836987.7998054])
+    assert ds.stamps_source == tmp_path / "times.txt"
+    (scans / "times.txt").write_text("0\n0.5\n1\n")  # one inside the scan folder wins
+    np.testing.assert_allclose(get_dataset("folder", scans).stamps(), [0, 0.5, 1])
+    (scans / "times.txt").write_text("0\n0.5\n")
+    with pytest.raises(DataError, match="times.txt.*2 times for 3 scans"):
+        get_dataset("folder", scans)
+
+
 def test_folder_empty(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(DataError, match="no scans"):

@@ -51,6 +51,7 @@ def test_loop_closure_cuts_error_and_loops_are_right(results, small_world):
     assert metrics["loops"]["accepted"] >= 1
     assert traj["after"]["ate_rmse_m"] < traj["before"]["ate_rmse_m"]
     assert metrics["loops"]["wrong"] == 0
+    assert metrics["oracle"] == []  # the simulator writes labels; the default segmenter does not read them
     # Recompute loop errors from loops.csv in the sensor frame, as an outside checker would.
     ds = get_dataset("kitti", small_world, sequence="00")
     rows = [r for r in csv.DictReader(open(results / "loops.csv")) if r["accepted"] == "1"]
@@ -67,3 +68,15 @@ def test_outputs_are_in_the_ground_truth_frame(results, small_world):
     # Both start at the first ground-truth pose and stay close (no alignment needed).
     assert np.allclose(est[0], cam[0], atol=1e-6)
     assert np.linalg.norm(est[:, :3, 3] - cam[:, :3, 3], axis=1).max() < 5.0
+
+
+def test_oracle_labels_only_when_asked_and_then_said(small_world, tmp_path):
+    cfg = tmp_path / "labels.yaml"
+    cfg.write_text("loop_closure:\n  pse_match:\n    segmenter: labels\n")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["run", str(small_world), "-s", "00", "-c", str(cfg), "-o", str(out),
+                                   "--no-progress", "--max-scans", "60"])
+    assert res.exit_code == 0, res.output
+    assert "ORACLE: oracle labels" in res.output
+    assert json.loads((out / "metrics.json").read_text())["oracle"][0].startswith("oracle labels")
+    assert "oracle labels" in (out / "report.html").read_text()

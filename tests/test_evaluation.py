@@ -9,13 +9,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slam import geometry
+from slam.bench.real_data import KITTI_POSES
 from slam.errors import DataError, SlamError
 from slam.evaluation.trajectory import ate, evaluate_trajectories, kitti_relative_error, rpe
 from slam.evaluation.files import associate, evaluate_files, read_poses, write_kitti, write_tum
 from slam.evaluation.loops import (QueryRecord, accepted_loop_errors, count_wrong_loops, has_eligible_positive,
                                loop_precision_recall)
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "kitti_poses"
+REAL = KITTI_POSES
 
 
 def planar_path(xy: np.ndarray) -> np.ndarray:

@@ -3,7 +3,6 @@ under the sensor, the written ground truth and calibration, and the real KITTI 0
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +12,7 @@ from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
 from slam import geometry
+from slam.bench.real_data import REAL_DATA
 from slam.cli.main import app
 from slam.errors import DataError
 from slam.simulation import SimParams
@@ -21,7 +21,7 @@ from slam.simulation.mesh import ROAD, SIDEWALK, TERRAIN
 from slam.simulation.sensor import LabelledScene, Lidar
 
 P = SimParams()
-REAL = Path(os.environ.get("PSE_SLAM_REAL_DATA", Path(__file__).resolve().parents[2] / "shared/data/real"))
+REAL = REAL_DATA
 # streets (m): east along y=0, a block to the north, south across the first street at x=150, and back west
 # along y=0 from x=50: that stretch is driven again in the opposite direction
 STREETS = np.array([(-100, 0), (300, 0), (300, 150), (150, 150), (150, -100), (50, -100), (50, 0), (-100, 0)], float)

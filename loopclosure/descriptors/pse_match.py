@@ -1,7 +1,7 @@
 """PSE-Match (Yin et al., T-ITS 2022): semantic spherical projection -> spherical CNN -> NetVLAD.
 
-`describe` segments the local map into attributes (dataset labels when the map carries them, else
-the geometric segmenter; or the one named by `segmenter`), drops dynamic and unknown points,
+`describe` segments the local map into attributes (the segmenter named by `segmenter`: geometric by
+default, which sees points only; dataset labels only when asked for), drops dynamic and unknown points,
 projects each static attribute onto its spherical grid and runs the network.
 
 `describe` output:
@@ -46,7 +46,8 @@ class PSEMatch:
     """The PSE-Match descriptor with trained weights.
 
     weights: "default" (shipped) or a path written by `pse-slam train`.
-    segmenter: "auto" (labels when the map has them, else geometric), "labels", "geometric", "learned".
+    segmenter: "geometric" (points only), "learned" (points only) or "labels" (the map's dataset
+        labels: an oracle, for measuring the descriptor apart from the segmentation).
     threads: torch CPU threads for inference (1 keeps it from competing with the SLAM threads).
     min_points: maps with fewer static points get an empty description (never matches).
     """
@@ -54,7 +55,7 @@ class PSEMatch:
     name = "pse-match"
     default_max_distance = 0.8  # Euclidean, descriptors are unit vectors (0..2)
 
-    def __init__(self, weights: str = "default", segmenter: str = "auto", threads: int | None = 1,
+    def __init__(self, weights: str = "default", segmenter: str = "geometric", threads: int | None = 1,
                  min_points: int = 100):
         import torch
 
@@ -67,8 +68,7 @@ class PSEMatch:
             torch.set_num_threads(threads)
         self.segmenter_name = segmenter
         self._segmenters: dict[str, object] = {}
-        if segmenter != "auto":
-            self._segmenter(segmenter)  # fail early on unknown names or missing weights
+        self._segmenter(segmenter)  # fail early on unknown names or missing weights
         self.min_points = min_points
 
     def _segmenter(self, name: str):
@@ -78,10 +78,7 @@ class PSEMatch:
 
     def attributes(self, local_map: LocalMap) -> np.ndarray:
         """(N,) attributes of the map's points from the configured source."""
-        name = self.segmenter_name
-        if name == "auto":
-            name = "labels" if local_map.labels is not None else "geometric"
-        return self._segmenter(name).segment(local_map.points, local_map.labels)
+        return self._segmenter(self.segmenter_name).segment(local_map.points, local_map.labels)
 
     def describe_grids(self, grids: np.ndarray) -> np.ndarray:
         """(B, dim) float32 descriptors of (B, 3, 2, n, n) grids."""

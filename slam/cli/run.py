@@ -15,6 +15,8 @@ def _print_summary(summary) -> None:
     typer.echo(f"scans {summary.num_scans} (skipped {summary.skipped}), keyframes {summary.num_keyframes}, "
                f"loops accepted {summary.loops_accepted}, rejected {summary.loops_rejected}")
     m = summary.metrics
+    for what in m.get("oracle", []):
+        typer.secho(f"ORACLE: {what}", fg=typer.colors.YELLOW)
     traj = m.get("trajectory")
     if traj:
         before, after = traj["before"]["ate_rmse_m"], traj["after"]["ate_rmse_m"]

@@ -2,7 +2,10 @@
 
 Files are taken in natural name order (scan2 before scan10). Points are in each file's own frame,
 taken as the sensor frame, metres. Per-point times come from a `t`, `time` or `timestamp` field of a
-.pcd/.ply when present. No ground truth and no scan times (stamps() is None).
+.pcd/.ply when present. Scan stamps come from a `times.txt` (one line per scan, seconds) in the
+folder or beside it, as the keyframe folders of SC-A-LOAM and FAST_LIO_SLAM have it (`DIR/Scans/*.pcd`,
+`DIR/times.txt`); without one, stamps() is None and the runner assumes `data.scan_rate_hz`. No
+ground truth.
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from slam.datasets.base import Frame, SensorFrameTruth, check_points, checked_index, normalise_times
-from slam.datasets.kitti import read_bin
+from slam.datasets.kitti import read_bin, read_times
 from slam.errors import BadScanError, DataError, DependencyError
 
 log = logging.getLogger(__name__)
@@ -96,6 +99,13 @@ class FolderDataset(SensorFrameTruth):
             log.warning("%s mixes scan formats: %s", self.folder, sorted({p.suffix for p in files}))
         self.name = self.folder.name
         self.gt_poses: np.ndarray | None = None
+        self._stamps, self.stamps_source = None, None
+        for path in (self.folder / "times.txt", self.folder.parent / "times.txt"):
+            self._stamps = read_times(path, len(self.scan_files))
+            if self._stamps is not None:
+                self.stamps_source = path
+                log.info("%s: scan stamps from %s", self.folder, path)
+                break
 
     def __len__(self) -> int:
         return len(self.scan_files)
@@ -109,5 +119,5 @@ class FolderDataset(SensorFrameTruth):
         return Frame(index=index, points=points, timestamps=timestamps)
 
     def stamps(self) -> np.ndarray | None:
-        """None: a plain folder carries no scan times."""
-        return None
+        """(N,) scan stamps (s) from times.txt, or None when the folder has none."""
+        return None if self._stamps is None else self._stamps.copy()

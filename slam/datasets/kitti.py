@@ -112,6 +112,20 @@ def _declares_distortion(path: Path) -> bool:
         return False
 
 
+def read_times(path: Path, num_scans: int) -> np.ndarray | None:
+    """(num_scans,) scan stamps in seconds from a times.txt (one number per line, one line per
+    scan, as KITTI, SC-A-LOAM and FAST_LIO_SLAM write it), or None when there is no such file."""
+    if not path.is_file():
+        return None
+    try:
+        times = np.loadtxt(path, dtype=np.float64, ndmin=1).reshape(-1)
+    except ValueError as exc:
+        raise DataError(path, f"unreadable times ({exc})") from exc
+    if len(times) != num_scans:
+        raise DataError(path, f"{len(times)} times for {num_scans} scans")
+    return times
+
+
 class KittiDataset:
     """Lazy KITTI odometry sequence; Frame.points in the Velodyne frame, stamps from times.txt (s).
 
@@ -134,21 +148,10 @@ class KittiDataset:
         self.Tr = read_calib_tr(self.seq_dir / "calib.txt")
         # KITTI's Tr is orthonormal only to ~1e-7: a true inverse (as kiss-icp) makes the round trip exact.
         self.Tr_inv = np.linalg.inv(self.Tr)
-        self._stamps = self._read_times(self.seq_dir / "times.txt")
+        self._stamps = read_times(self.seq_dir / "times.txt", len(self.scan_files))
         self.stamps_source = self.seq_dir / ("times.txt" if self._stamps is not None else "velodyne")
         self.gt_poses = self._read_gt()
         self.azimuth_times = _declares_distortion(self.seq_dir / "world.json")
-
-    def _read_times(self, path: Path) -> np.ndarray | None:
-        if not path.is_file():
-            return None
-        try:
-            times = np.loadtxt(path, dtype=np.float64, ndmin=1).reshape(-1)
-        except ValueError as exc:
-            raise DataError(path, f"unreadable times ({exc})") from exc
-        if len(times) != len(self.scan_files):
-            raise DataError(path, f"{len(times)} times for {len(self.scan_files)} scans")
-        return times
 
     def _read_gt(self) -> np.ndarray | None:
         seq = self.seq_dir.name

@@ -75,7 +75,8 @@ def _plots(run: RunFiles, replot: bool) -> dict[str, Path]:
 
 
 def _metrics_table(runs: list[RunFiles]) -> str:
-    head = "".join(f"<th>{html.escape(r.folder.name)}<br>{html.escape(r.descriptor)}</th>" for r in runs)
+    head = "".join(f"<th>{html.escape(r.folder.name)}<br>{html.escape(r.descriptor)}"
+                   + ("<br><b>oracle labels</b>" if r.metrics.get("oracle") else "") + "</th>" for r in runs)
     rows = "".join(f'<tr><td class="k">{html.escape(label)}</td>'
                    + "".join(f"<td>{_cell(r.metrics, path, fmt)}</td>" for r in runs) + "</tr>"
                    for label, path, fmt in METRIC_ROWS)
@@ -104,7 +105,8 @@ def write_report(folder: Path, gt_file: Path | None = None, replot: bool = False
     plots = _plots(run, replot or gt_file is not None)
     images = "".join(_img(p, k) for k, p in plots.items())
     protocol = _get(run.metrics, ("loops", "protocol")) or ""
-    body = (f"<h2>Metrics</h2>{_metrics_table([run])}<p><small>{html.escape(protocol)}</small></p>"
+    oracle = "".join(f'<p class="oracle"><b>Oracle input:</b> {html.escape(o)}</p>' for o in run.metrics.get("oracle", []))
+    body = (f"{oracle}<h2>Metrics</h2>{_metrics_table([run])}<p><small>{html.escape(protocol)}</small></p>"
             f'<h2>Plots</h2><div class="plots">{images}</div>'
             f"<h2>Loops ({len(run.loops)} verified candidates; query/match are scan indices)</h2>{_loop_table(run)}"
             f"<h2>Config used</h2><pre>{html.escape(run.config_text)}</pre>")

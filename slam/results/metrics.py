@@ -15,6 +15,17 @@ LOOP_PROTOCOL = ("retrieval: top-1 of each keyframe query over keyframes older t
                  f"by > {WRONG_LOOP_M:g} m or > {WRONG_LOOP_DEG:g} deg")
 
 
+def oracle_inputs(config) -> list[str]:
+    """What of the dataset's ground truth the run used, in words (empty: none, the default). Every
+    output of a run names these: metrics.json ("oracle"), the report and the summary line."""
+    used = []
+    if config.loop_closure.enabled and config.loop_closure.descriptor == "pse-match" \
+            and config.loop_closure.pse_match.segmenter == "labels":
+        used.append("oracle labels: the dataset's SemanticKITTI labels gave PSE-Match its point semantics "
+                    "(loop_closure.pse_match.segmenter: labels)")
+    return used
+
+
 def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarray,
                 skipped: int, wall_s: float) -> dict:
     """Everything measurable about a finished run (`pipeline`: the SlamPipeline that made it);
@@ -22,6 +33,7 @@ def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarra
     n = len(poses)
     accepted = [r for r in pipeline.loops if r.result.accepted and not r.in_map]
     metrics: dict = {
+        "oracle": oracle_inputs(pipeline.config),
         "num_scans": n, "num_keyframes": len(pipeline.keyframes), "skipped_scans": skipped,
         "loops": {"verified": len(pipeline.loops), "accepted": len(accepted),
                   "rejected": len(pipeline.loops) - len(accepted)},
@@ -42,7 +54,8 @@ def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarra
         metrics["loops"]["skipped_implausible"] = pipeline.loop_closer.implausible
         metrics["loops"]["retrieval"] = _retrieval_pr(pipeline, gt)
         lc = pipeline.config.loop_closure
-        gap = max(lc.exclusion_seconds * pipeline.config.data.scan_rate_hz, 1)
+        period = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.0
+        gap = max(round(lc.exclusion_seconds / period) if period > 0 else 1, 1)  # the window in scans, from the stamps
         own = [k.scan for k in pipeline.keyframes]
         if own:
             metrics["loops"]["revisits"] = revisit_coverage(own, gt, [r.query_scan for r in accepted], int(gap))
@@ -50,7 +63,7 @@ def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarra
     return metrics
 
 
-def _retrieval_pr(pipeline: SlamPipeline, gt: np.ndarray) -> dict:
+def _retrieval_pr(pipeline, gt: np.ndarray) -> dict:
     kf_scans = np.array([k.scan for k in pipeline.keyframes])
     records = [QueryRecord(q.query_scan, q.match_scan, q.distance,
                            has_eligible_positive(q.query_scan, kf_scans[kf_scans <= q.eligible_upto_scan], gt))
