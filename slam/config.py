@@ -133,6 +133,14 @@ class PseMatchConfig(Section):
         "(metrics.json, the report and the summary say so when it is used)")
     threads: int | None = Field(1, ge=1, description="torch CPU threads for inference")
     min_points: int = Field(100, ge=1, description="maps with fewer static points get an empty description")
+    # the geometric segmenter's sensor (loopclosure/semantics/sensor.py)
+    sensor_height_m: float | None = Field(None, gt=0, description="LiDAR height above the ground (m); None: "
+                                          "estimated from the clouds (the dominant low plane below the sensor)")
+    vertical_fov_deg: tuple[float, float] | None = Field(
+        None, description="(lowest, highest) beam elevation (deg), e.g. [-24.8, 2] HDL-64E, [-30, 10] HDL-32E, "
+                          "[-22.5, 22.5] OS1-64, [-35, 35] Livox Avia; None: estimated (elevation percentiles)")
+    level_tilt_deg: float | None = Field(5.0, ge=0, description="clouds whose ground plane is tilted more than "
+                                         "this (handheld sensors) are levelled before segmentation; None: never")
 
 
 class LoopClosureConfig(Section):

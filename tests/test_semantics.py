@@ -69,6 +69,20 @@ def test_geometric_segmenter_finds_ground_and_parked_cars(scan):
     assert iou(truth, pred, STRUCTURE) > 0.5
 
 
+def test_geometric_segmenter_estimates_the_reference_sensor_and_keeps_its_output(scan):
+    """On the simulator's 64-beam sensor (1.73 m, +2 degrees) the estimates land near the reference
+    values, which are then used exactly: the output is the one the PSE-Match weights were trained on."""
+    from loopclosure.semantics.geometric import GeometricSegmenter
+
+    points, _ = scan
+    estimating = GeometricSegmenter()
+    fixed = GeometricSegmenter(sensor_height_m=1.73, vertical_fov_deg=(-24.8, 2.0), level_tilt_deg=None)
+    assert np.array_equal(estimating.segment(points), fixed.segment(points))
+    assert abs(estimating.sensor.height_estimate - 1.73) < 0.1
+    assert abs(estimating.sensor.fov_estimate[1] - 2.0) < 0.5 and abs(estimating.sensor.fov_estimate[0] + 24.8) < 1.0
+    assert estimating.state.height_m == 1.73 and estimating.state.fov_deg == (-24.8, 2.0)
+
+
 def test_geometric_segmenter_on_a_local_map_without_a_sensor_pattern():
     """A cloud without scan rings (as a voxelised local map): flat ground, a wall, a pole, a car box."""
     rng = np.random.default_rng(0)

@@ -50,13 +50,16 @@ class PSEMatch:
         labels: an oracle, for measuring the descriptor apart from the segmentation).
     threads: torch CPU threads for inference (1 keeps it from competing with the SLAM threads).
     min_points: maps with fewer static points get an empty description (never matches).
+    sensor_height_m, vertical_fov_deg (lowest, highest), level_tilt_deg: the sensor, for the geometric
+        segmenter (None: estimated from the maps; loopclosure/semantics/sensor.py).
     """
 
     name = "pse-match"
     default_max_distance = 0.8  # Euclidean, descriptors are unit vectors (0..2)
 
     def __init__(self, weights: str = "default", segmenter: str = "geometric", threads: int | None = 1,
-                 min_points: int = 100):
+                 min_points: int = 100, sensor_height_m: float | None = None,
+                 vertical_fov_deg: tuple[float, float] | None = None, level_tilt_deg: float | None = 5.0):
         import torch
 
         from loopclosure.model import load_model
@@ -67,13 +70,19 @@ class PSEMatch:
         if threads:
             torch.set_num_threads(threads)
         self.segmenter_name = segmenter
+        if vertical_fov_deg is not None and not vertical_fov_deg[0] < vertical_fov_deg[1]:
+            from slam.errors import ConfigError
+
+            raise ConfigError(f"vertical_fov_deg is (lowest, highest) elevation: got {tuple(vertical_fov_deg)}")
+        self.sensor = {"sensor_height_m": sensor_height_m, "vertical_fov_deg": vertical_fov_deg,
+                       "level_tilt_deg": level_tilt_deg}
         self._segmenters: dict[str, object] = {}
         self._segmenter(segmenter)  # fail early on unknown names or missing weights
         self.min_points = min_points
 
     def _segmenter(self, name: str):
         if name not in self._segmenters:
-            self._segmenters[name] = get_segmenter(name)
+            self._segmenters[name] = get_segmenter(name, **(self.sensor if name == "geometric" else {}))
         return self._segmenters[name]
 
     def attributes(self, local_map: LocalMap) -> np.ndarray:

@@ -10,9 +10,22 @@
    and up to the top of the view (a HDL-64E sees nothing above +2 degrees, so a 20 m facade 10 m
    away shows only its lowest 2 m) are STRUCTURE; the rest (poles, trunks, crowns, fences, hedges,
    signs) is OBJECT.
-Points more than 1 m below the ground are UNKNOWN. All of it is vectorised numpy/scipy, so it
-runs on every keyframe map of a SLAM run (timed by slam/bench/segmentation_iou.py). The default
-thresholds were tuned on synthetic sequence 2000 (scans and 5-scan maps).
+Points more than 1 m below the ground are UNKNOWN.
+
+The sensor (loopclosure/semantics/sensor.py): its height above the ground (Patchwork++'s seeds,
+the clearance of the direction search) and the top of its vertical field of view (the top of the
+view over a column) come from the arguments, else from the clouds (the dominant low plane and
+elevation percentiles, as running values per segmenter; the reference HDL-64E values 1.73 m and +2
+degrees when the estimates are near them). A cloud whose ground plane is tilted more than
+`level_tilt_deg` (a handheld sensor) is turned level before it is segmented. So a handheld Livox
+Avia (+-35 degrees, 0.5-1.5 m up) or an Ouster OS1 (+-16..22 degrees) needs no settings. The top
+of the view is one elevation for every azimuth: for a forward-looking circular view it is the
+top at the centre (columns at its sides reach it less often).
+
+All of it is vectorised numpy/scipy, so it runs on every keyframe map of a SLAM run (timed by
+slam/bench/segmentation_iou.py; slam/bench/sensor_estimation.py compares fixed and estimated
+sensor values on real scans). The default thresholds were tuned on synthetic sequence 2000 (scans
+and 5-scan maps).
 """
 from __future__ import annotations
 
@@ -21,6 +34,7 @@ import numpy as np
 from loopclosure.semantics.attributes import DYNAMIC, GROUND, OBJECT, STRUCTURE, UNKNOWN
 from loopclosure.semantics.grid import Grid
 from loopclosure.semantics.ground import GroundModel
+from loopclosure.semantics.sensor import REFERENCE_HEIGHT_M, SensorModel, SensorState, levelling_rotation
 
 _BANDS = (1.0, 1.8, 2.6, 4.0)  # upper edges (m above ground) of the height bands above the ground band
 _LOW, _ABOVE_CAR, _TALL = 2, 2, 3  # bands < _LOW: car body; band _ABOVE_CAR: over a car roof; >= _TALL: tall
@@ -28,44 +42,58 @@ _GROUND_BLOCK = 2  # ground columns are 2 x 2 object columns
 
 
 class GeometricSegmenter:
-    """sensor_height (m) and fov_up_deg (the highest beam's elevation) give the highest point that the
-    sensor can see over each column; radius (m) bounds the grid; ground_points: how many points
-    Patchwork++ sees at most; align_step_deg: resolution of the dominant-direction search (0: off,
-    the grid stays on the sensor's axes); other lengths are metres."""
+    """sensor_height_m: the sensor's height above the ground (None: estimated); vertical_fov_deg:
+    (lowest, highest) beam elevation (None: estimated), whose top gives the highest point that the
+    sensor can see over each column; level_tilt_deg: clouds whose ground is tilted more than this
+    are levelled first (None: never); sensor_window: clouds in the running estimates (see
+    `SensorModel`); radius (m) bounds the grid; ground_points: how many points Patchwork++ sees at
+    most; align_step_deg: resolution of the dominant-direction search (0: off, the grid stays on the
+    sensor's axes); other lengths are metres. `sensor` holds the estimates, `state` the values the
+    latest cloud was segmented with."""
 
     name = "geometric"
 
-    def __init__(self, sensor_height: float = 1.73, fov_up_deg: float = 2.0, radius: float = 80.0,
+    def __init__(self, sensor_height_m: float | None = None, vertical_fov_deg: tuple[float, float] | None = None,
+                 level_tilt_deg: float | None = 5.0, sensor_window: int = 9, radius: float = 80.0,
                  cell: float = 0.5, ground_band: float = 0.2, car_length: tuple[float, float] = (2.0, 6.5),
                  car_max_width: float = 3.5, structure_height: float = 4.0, structure_length: float = 4.0,
                  ceiling_margin: float = 0.35, wall_reach: float = 0.2, wall_high: float = 0.3,
                  ground_points: int = 15_000, align_step_deg: float = 5.0):
-        self.ground = GroundModel(sensor_height=sensor_height, max_points=ground_points)
+        self.sensor = SensorModel(sensor_height_m, vertical_fov_deg, window=sensor_window)
+        self.level_tilt_deg = level_tilt_deg
+        self.state: SensorState | None = None
+        self.ground = GroundModel(sensor_height=REFERENCE_HEIGHT_M, max_points=ground_points)
         self.radius, self.cell, self.ground_band = radius, cell, ground_band
         self.align_step_deg = align_step_deg
         self.car_length, self.car_max_width = car_length, car_max_width
         self.structure_height, self.structure_length = structure_height, structure_length
         self.wall_reach, self.wall_high = wall_reach, wall_high
         # the margin covers the 0.3 m voxels of a local map, which keep one point per voxel, not the top
-        self._tan_up, self.ceiling_margin = np.tan(np.radians(fov_up_deg)), ceiling_margin
-        self._ceilings: dict[int, np.ndarray] = {}
+        self.ceiling_margin = ceiling_margin
+        self._ceilings: dict[tuple[int, float], np.ndarray] = {}
 
     def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
         points = np.ascontiguousarray(points, dtype=np.float32)
         out = np.full(len(points), GROUND, dtype=np.uint8)
         if len(points) == 0:
             return out
-        points = self._align(points)
+        self.state = state = self.sensor.update(points, need_plane=self.level_tilt_deg is not None)
+        plane, tilt = state.plane, self.level_tilt_deg
+        if tilt is not None and plane is not None and plane.tilt_deg > tilt:
+            points = points @ levelling_rotation(plane.normal).T.astype(np.float32)
+        points = self._align(points, state.height_m)
         grid = Grid.covering(points, self.cell, self.radius, step=4 * self.cell * _GROUND_BLOCK)
         ij = grid.ij(points)
-        h = self.ground.height(points, ij // _GROUND_BLOCK, grid.coarser(_GROUND_BLOCK))
+        h = self.ground.height(points, ij // _GROUND_BLOCK, grid.coarser(_GROUND_BLOCK),
+                               sensor_height=state.height_m)
         out[h < -1.0] = UNKNOWN
         above = np.flatnonzero(h >= self.ground_band)
         if len(above):
-            out[above] = self._classify_above(points[above, 2], h[above], grid.flat(ij[above]), grid)
+            out[above] = self._classify_above(points[above, 2], h[above], grid.flat(ij[above]), grid,
+                                              state.fov_deg[1])
         return out
 
-    def _align(self, points: np.ndarray) -> np.ndarray:
+    def _align(self, points: np.ndarray, sensor_height: float) -> np.ndarray:
         """The points turned about z so that the dominant wall direction runs along a grid axis.
 
         Columns are square cells, so the components (and their errors) of a street depend on how it
@@ -74,7 +102,7 @@ class GeometricSegmenter:
         place the same whatever the heading of the sensor."""
         if self.align_step_deg <= 0:
             return points
-        sample = points[points[:, 2] > -self.ground.sensor_height + 1.0]  # clear of the ground
+        sample = points[points[:, 2] > -sensor_height + 1.0]  # clear of the ground
         if len(sample) < 50:
             return points
         sample = sample[:: max(1, len(sample) // 3000), :2].astype(np.float64)
@@ -92,15 +120,21 @@ class GeometricSegmenter:
         turned[:, 0], turned[:, 1] = points[:, 0] * c + points[:, 1] * s, points[:, 1] * c - points[:, 0] * s
         return turned
 
-    def _ceiling(self, grid: Grid) -> np.ndarray:
-        """(C,) sensor-frame z of the highest beam over each column, less the margin."""
-        if grid.size not in self._ceilings:
+    def _ceiling(self, grid: Grid, fov_up_deg: float) -> np.ndarray:
+        """(C,) sensor-frame z of the highest beam (at fov_up_deg) over each column, less the margin."""
+        key = (grid.size, fov_up_deg)
+        if key not in self._ceilings:
+            if len(self._ceilings) > 16:  # a sensor whose estimate moves: keep the cache small
+                self._ceilings.clear()
             x, y = grid.centres(np.arange(grid.size**2))
-            self._ceilings[grid.size] = (np.hypot(x, y) * self._tan_up - self.ceiling_margin).astype(np.float32)
-        return self._ceilings[grid.size]
+            tan_up = np.tan(np.radians(fov_up_deg))
+            self._ceilings[key] = (np.hypot(x, y) * tan_up - self.ceiling_margin).astype(np.float32)
+        return self._ceilings[key]
 
-    def _classify_above(self, z: np.ndarray, h: np.ndarray, cells: np.ndarray, grid: Grid) -> np.ndarray:
-        """Attributes (K,) of points at sensor-frame z (K,), h (K,) m above the ground, in columns cells (K,)."""
+    def _classify_above(self, z: np.ndarray, h: np.ndarray, cells: np.ndarray, grid: Grid,
+                        fov_up_deg: float) -> np.ndarray:
+        """Attributes (K,) of points at sensor-frame z (K,), h (K,) m above the ground, in columns
+        cells (K,), seen by a sensor whose highest beam is at fov_up_deg."""
         band = np.searchsorted(np.asarray(_BANDS, dtype=h.dtype), h).astype(np.uint8)
         bits = np.zeros(grid.size**2, dtype=np.uint8)  # bit b set: the column has points in band b
         for b in range(len(_BANDS) + 1):
@@ -109,7 +143,7 @@ class GeometricSegmenter:
         top_h, top_z = np.zeros(len(bits), np.float32), np.full(len(bits), -np.inf, np.float32)
         np.maximum.at(top_h, cells, h)
         np.maximum.at(top_z, cells, z)
-        high = (top_h >= self.structure_height) | (top_z >= self._ceiling(grid))
+        high = (top_h >= self.structure_height) | (top_z >= self._ceiling(grid, fov_up_deg))
         low = band < _LOW
         is_car = self._car_cells(bits, cells[low], h[low], grid)
         is_car &= (bits & (1 << _ABOVE_CAR)) == 0  # a pole or trunk beside a car stays static
