@@ -69,6 +69,15 @@ class LoopConsistency:
         self.offered.append(rec)
         _insert(graph, rec)
 
+    def settle(self, graph: PoseGraph) -> None:
+        """Mark rejected the loops the graph dropped by itself because no solve was possible with
+        them (`PoseGraph.dropped_loops`)."""
+        for rec in self.offered:
+            if rec.handle is not None and rec.handle in graph.dropped_loops:
+                reason = graph.dropped_loops[rec.handle]
+                rec.handle = None
+                _reject(rec, f"dropped by the pose graph ({reason})")
+
     def admit(self, graph: PoseGraph, rec: LoopRecord) -> bool:
         """Record the offered loop; True if it passes the gate (or the gate is off). Does not touch the graph."""
         self.offered.append(rec)
@@ -97,6 +106,7 @@ class LoopConsistency:
         self._keyframes_since_group = self._new_since_group = 0
         if self.config.group_check == "none" or not self.offered:
             return
+        self.settle(graph)
         loops = [(r.match, r.query, r.result.T_match_query, np.linalg.inv(self.covariance(r))) for r in self.offered]
         weights = graph.gnc_weights(loops, self.config.probability)
         for rec, w in zip(self.offered, weights):

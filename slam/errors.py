@@ -25,6 +25,11 @@ class BadScanError(DataError):
     """One scan is unusable (truncated, empty, non-finite). A long run skips it and counts it."""
 
 
+class GraphError(SlamError):
+    """The pose graph was given a bad factor or pose, or cannot be solved. The message names the
+    factor (e.g. "loop 40->12") or says what was wrong and what to do."""
+
+
 class DependencyError(SlamError):
     """An optional dependency is missing; the message says what to install."""
 

@@ -196,6 +196,7 @@ class SlamPipeline:
             with self.timer("consistency"):
                 self.consistency.group_check(self.graph)
             self.graph.optimize()
+            self.consistency.settle(self.graph)
         return records
 
     def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:
@@ -286,6 +287,7 @@ class SlamPipeline:
             if not self.aligned and self._unaligned:
                 self._try_align()
             self.graph.optimize()
+            self.consistency.settle(self.graph)
         if self.loop_closer is not None and self.consistency.keyframe_done():
             with self.timer("consistency"):
                 self.consistency.group_check(self.graph)

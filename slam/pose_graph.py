@@ -4,6 +4,13 @@ Variables are keyframe poses T_world_keyframe (4x4, sensor frame). Factors:
 a prior on the first keyframe (or on the fixed keyframes of a saved map), odometry between-factors with a Gaussian noise model, and loop
 between-factors behind a robust kernel. Information matrices are 6x6 in GTSAM's Pose3 tangent
 order: rotation (rad) first, then translation (m).
+
+No GTSAM exception leaves this module. What enters is checked first (`GraphError` naming the
+factor: finite rigid poses; (6,6) finite, symmetric, positive definite information; keyframes that
+exist). A solve GTSAM cannot do (e.g. an indeterminate system) is recovered in `optimize`: a new
+iSAM2 is solved on this class's own copy of the factors from the last estimate, with weak odometry
+strengthened and the newest loops left out as needed; GraphError if nothing solves. Loops left
+out so are in `PoseGraph.dropped_loops`.
 """
 from __future__ import annotations
 
@@ -13,7 +20,18 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from slam.errors import GraphError
+
 logger = logging.getLogger(__name__)
+
+# What the gtsam bindings raise for its C++ exceptions (IndeterminantLinearSystemException and most
+# others arrive as RuntimeError, std::invalid_argument as ValueError, std::out_of_range as IndexError).
+_GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
+# The odometry floor of a recovery: an edge whose information's largest eigenvalue is under this
+# fraction of the median edge's (or, if larger, the median loop's) is scaled up to it. Scaled, not
+# clipped per eigenvalue: GTSAM cannot solve a long chain whose rotation is no stiffer than its
+# translation (information near isotropic), so the edge's shape is kept.
+ODOMETRY_FLOOR = 1e-2
 
 _KERNELS = {
     "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
@@ -38,7 +56,11 @@ def odometry_information(config, T_rel: np.ndarray) -> np.ndarray:
 
 
 class PoseGraph:
-    """Incremental pose graph: add keyframes and factors, `optimize`, read 4x4 estimates."""
+    """Incremental pose graph: add keyframes and factors, `optimize`, read 4x4 estimates.
+
+    dropped_loops: handle -> reason for every loop the graph took out by itself because no solve
+    was possible with it (see `optimize`). Such a loop is out of the graph as if `remove_loop` had
+    been called (removing it again is a no-op); the caller should mark it rejected."""
 
     def __init__(self, robust_kernel: str, kernel_width: float, relinearize_threshold: float = 0.01,
                  prior_sigma: float = 1e-6, *, extra_iterations: int, anchor_first: bool = True):
@@ -50,14 +72,19 @@ class PoseGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = 1
+        self._params = params  # for a rebuild
         self._isam = gtsam.ISAM2(params)
         self._kernel = _KERNELS[robust_kernel].Create(kernel_width)
         self._prior_sigma = prior_sigma
         self._extra_iterations = extra_iterations
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
-        self._all_factors = gtsam.NonlinearFactorGraph()  # priors and odometry, for g2o export and GNC
+        self._all_factors = gtsam.NonlinearFactorGraph()  # priors and odometry, for g2o export, GNC and rebuilds
+        self._odometry: dict[int, tuple] = {}  # position in _all_factors -> (i, j, Pose3, information)
+        self._guesses = gtsam.Values()  # every variable's initial estimate, for a rebuild
         self._loops: dict[int, gtsam.BetweenFactorPose3] = {}  # handle -> the loop's Gaussian factor
+        self._robust: dict[int, gtsam.BetweenFactorPose3] = {}  # handle -> the loop's factor in iSAM2
+        self._loop_scale: dict[int, float] = {}  # handle -> information's largest eigenvalue, every loop
         self._loop_index: dict[int, int] = {}  # handle -> iSAM2 factor index
         self._pending_loops: list[tuple[int, int]] = []  # (handle, position in _new_factors)
         self._remove: list[int] = []  # iSAM2 factor indices to remove on the next update
@@ -68,65 +95,110 @@ class PoseGraph:
         self._num_variables = 0  # variables added (pending or in iSAM2)
         self._loops_since_update = 0
         self._anchor_first = anchor_first
+        self._floor: float | None = None  # set by a recovery that strengthened the odometry
         self.num_loops = 0
+        self.dropped_loops: dict[int, str] = {}
 
     def __len__(self) -> int:
         return self._num_variables
 
     def add_keyframe(self, key: int, T_world_keyframe: np.ndarray) -> None:
         """Add a variable with its initial estimate; the first one added gets the prior (fixed)."""
-        pose = gtsam.Pose3(np.asarray(T_world_keyframe, dtype=float))
-        self._new_values.insert(key, pose)
-        self._num_variables += 1
+        pose = self._new_variable(key, T_world_keyframe)
         if len(self) == 1 and self._anchor_first:
             self._add(gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Isotropic.Sigma(6, self._prior_sigma)))
 
     def add_fixed(self, key: int, T_world_keyframe: np.ndarray) -> None:
         """A variable held at T_world_keyframe by a tight prior (a keyframe of a saved map)."""
-        pose = gtsam.Pose3(np.asarray(T_world_keyframe, dtype=float))
-        self._new_values.insert(key, pose)
-        self._num_variables += 1
+        pose = self._new_variable(key, T_world_keyframe)
         self._add(gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Isotropic.Sigma(6, self._prior_sigma)))
+
+    def _new_variable(self, key: int, T_world_keyframe: np.ndarray) -> gtsam.Pose3:
+        if key in self:
+            raise GraphError(f"keyframe {key}: already in the graph")
+        pose = gtsam.Pose3(_rigid(T_world_keyframe, f"keyframe {key}: pose"))
+        self._new_values.insert(key, pose)
+        self._guesses.insert(key, pose)
+        self._num_variables += 1
+        return pose
 
     def __contains__(self, key: int) -> bool:
         return self._new_values.exists(key) or self._isam.valueExists(key)
 
     def add_odometry(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
         """Between-factor from keyframe i to j: T_i_j = inv(T_world_i) @ T_world_j."""
-        noise = gtsam.noiseModel.Gaussian.Information(np.asarray(information, dtype=float))
-        self._add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(np.asarray(T_i_j, dtype=float)), noise))
+        name = f"odometry {i}->{j}"
+        measured = self._measurement(name, i, j, T_i_j)
+        information = _information(information, name)
+        if self._floor is not None:
+            information = _floored(information, self._floor)
+        noise = gtsam.noiseModel.Gaussian.Information(information)
+        self._odometry[self._all_factors.size()] = (i, j, measured, information)
+        self._add(gtsam.BetweenFactorPose3(i, j, measured, noise))
 
     def add_loop(self, match: int, query: int, T_match_query: np.ndarray, information: np.ndarray) -> int:
         """Robust loop between-factor: measured pose of `query` in the frame of `match`.
         Returns a handle for `remove_loop`."""
-        gaussian = gtsam.noiseModel.Gaussian.Information(np.asarray(information, dtype=float))
+        name = f"loop {query}->{match}"
+        measured = self._measurement(name, match, query, T_match_query)
+        information = _information(information, name)
+        gaussian = gtsam.noiseModel.Gaussian.Information(information)
         noise = gtsam.noiseModel.Robust.Create(self._kernel, gaussian)
-        measured = gtsam.Pose3(np.asarray(T_match_query, dtype=float))
         handle, self._next_handle = self._next_handle, self._next_handle + 1
+        self._loop_scale[handle] = np.linalg.eigvalsh(information)[-1]
         self._pending_loops.append((handle, self._new_factors.size()))
-        self._new_factors.add(gtsam.BetweenFactorPose3(match, query, measured, noise))
+        self._robust[handle] = gtsam.BetweenFactorPose3(match, query, measured, noise)
+        self._new_factors.add(self._robust[handle])
         # g2o cannot store robust models: export the Gaussian part.
         self._loops[handle] = gtsam.BetweenFactorPose3(match, query, measured, gaussian)
         self._loops_since_update += 1
         self.num_loops += 1
         return handle
 
+    def _measurement(self, name: str, a: int, b: int, T_a_b: np.ndarray) -> gtsam.Pose3:
+        """The checked relative pose of a between-factor from keyframe a to b."""
+        for key in (a, b):
+            if key not in self:
+                raise GraphError(f"{name}: keyframe {key} is not in the graph")
+        if a == b:
+            raise GraphError(f"{name}: a factor needs two different keyframes")
+        return gtsam.Pose3(_rigid(T_a_b, f"{name}: relative pose"))
+
     def remove_loop(self, handle: int) -> None:
-        """Take a loop factor out of the graph (it is removed on the next `optimize`)."""
+        """Take a loop factor out of the graph (it is removed on the next `optimize`). A loop the
+        graph dropped itself (in `dropped_loops`) is out already: nothing to do."""
+        if handle in self.dropped_loops:
+            return
         if handle not in self._loops:
             raise KeyError(f"no loop with handle {handle} in the graph")
         if handle not in self._loop_index:
             self.optimize()  # the factor must be in iSAM2 to have an index
+            if handle in self.dropped_loops:
+                return
         self._remove.append(self._loop_index.pop(handle))
-        del self._loops[handle]
+        del self._loops[handle], self._robust[handle]
         self._loops_since_update += 1
         self.num_loops -= 1
 
     def relative_covariance(self, i: int, j: int) -> np.ndarray:
         """(6,6) covariance of T_i_j = inv(T_world_i) @ T_world_j under the current graph (joint
         marginal of i and j, so shared drift cancels), in T_i_j's tangent space, rotation first."""
+        C = self._relative_covariance(i, j, f"covariance {i}->{j}")
+        if C is None:
+            raise GraphError(f"covariance {i}->{j}: GTSAM could not compute the joint marginal")
+        return C
+
+    def _relative_covariance(self, i: int, j: int, name: str) -> np.ndarray | None:
+        """relative_covariance, or None (with a warning) where GTSAM fails on the marginals."""
+        for key in (i, j):
+            if key not in self:
+                raise GraphError(f"{name}: keyframe {key} is not in the graph")
         self.optimize()
-        joint = self._isam.jointMarginalCovariance([i, j])
+        try:
+            joint = self._isam.jointMarginalCovariance([i, j])
+        except _GTSAM_ERRORS as error:
+            logger.warning("%s: GTSAM could not compute the joint marginal (%s)", name, _message(error))
+            return None
         C_ii, C_ij, C_jj = joint.at(i, i), joint.at(i, j), joint.at(j, j)
         T_ij = self._pose3(i).between(self._pose3(j))
         A = -T_ij.inverse().AdjointMap()  # d(T_i_j) / d(T_world_i); identity for T_world_j
@@ -134,40 +206,70 @@ class PoseGraph:
 
     def loop_chi2(self, match: int, query: int, T_match_query: np.ndarray, covariance: np.ndarray) -> float:
         """Squared Mahalanobis distance of a loop measurement from the graph's current relative
-        pose of the two keyframes, under the graph's uncertainty plus the loop's `covariance` (6,6)."""
-        S = self.relative_covariance(match, query) + np.asarray(covariance, dtype=float)
+        pose of the two keyframes, under the graph's uncertainty plus the loop's `covariance` (6,6).
+        Infinite (the loop fails any gate; a warning says why) where GTSAM cannot give the graph's."""
+        name = f"loop {query}->{match}"
+        measured = self._measurement(name, match, query, T_match_query)
+        covariance = _information(covariance, name, "covariance")
+        C = self._relative_covariance(match, query, name)
+        if C is None:
+            return float("inf")
+        S = C + covariance
         predicted = self._pose3(match).between(self._pose3(query))
-        e = gtsam.Pose3.Logmap(predicted.between(gtsam.Pose3(np.asarray(T_match_query, dtype=float))))
+        e = gtsam.Pose3.Logmap(predicted.between(measured))
         return float(e @ np.linalg.solve(S, e))
 
     def gnc_weights(self, loops: list[tuple[int, int, np.ndarray, np.ndarray]], probability: float) -> np.ndarray:
         """Graduated non-convexity (GTSAM's GncLMOptimizer, truncated least squares) over the
         priors and odometry (known inliers) plus `loops` (match, query, T_match_query, information):
         the weight of each loop, 1 for inliers and 0 for outliers. A loop is an inlier if its
-        residual fits the chi-square bound at `probability`. Batch, so its cost grows with the graph."""
+        residual fits the chi-square bound at `probability`. Batch, so its cost grows with the graph.
+        GraphError if GTSAM fails on it."""
         self.optimize()
         graph = gtsam.NonlinearFactorGraph()
         graph.push_back(self._all_factors)
         known = list(range(graph.size()))
         for match, query, T, info in loops:
-            noise = gtsam.noiseModel.Gaussian.Information(np.asarray(info, dtype=float))
-            graph.add(gtsam.BetweenFactorPose3(match, query, gtsam.Pose3(np.asarray(T, dtype=float)), noise))
+            name = f"loop {query}->{match}"
+            noise = gtsam.noiseModel.Gaussian.Information(_information(info, name))
+            graph.add(gtsam.BetweenFactorPose3(match, query, self._measurement(name, match, query, T), noise))
         params = gtsam.GncLMParams()
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known)
-        optimizer = gtsam.GncLMOptimizer(graph, self._isam.calculateEstimate(), params)
-        optimizer.setInlierCostThresholdsAtProbability(probability)
-        optimizer.optimize()
-        return np.asarray(optimizer.getWeights())[len(known):]
+        try:
+            optimizer = gtsam.GncLMOptimizer(graph, self._estimate(), params)
+            optimizer.setInlierCostThresholdsAtProbability(probability)
+            optimizer.optimize()
+            return np.asarray(optimizer.getWeights())[len(known):]
+        except _GTSAM_ERRORS as error:
+            raise GraphError(f"the group check of {len(loops)} loops failed in GTSAM ({_message(error)}); "
+                             "set consistency.group_check to none to run without it") from None
 
     def _add(self, factor) -> None:
         self._new_factors.add(factor)
         self._all_factors.add(factor)
 
-    def optimize(self) -> None:
-        """One iSAM2 update with the new factors (more iterations after a loop closure)."""
+    def optimize(self) -> list[int]:
+        """One iSAM2 update with the new factors (more iterations after a loop closure).
+
+        Where GTSAM fails (e.g. an indeterminate system), the graph is solved afresh (a new iSAM2)
+        from its last estimate: if some odometry edges are weak (under ODOMETRY_FLOOR) first with
+        them strengthened to that floor (kept from then on; one warning says so), then as it is;
+        then the same leaving out the loops added since the last successful update, newest first,
+        one more per try. GraphError if nothing solves. A warning for each loop left out.
+        Returns the handles of the loops this call left out; every call's are in `dropped_loops`
+        (handle -> reason), which the caller reads to mark them rejected (`remove_loop` on one is
+        a no-op)."""
         if self._new_factors.size() == 0 and self._new_values.size() == 0 and not self._remove:
-            return
+            return []
+        new_loops = [handle for handle, _ in self._pending_loops]
+        try:
+            self._update()
+        except _GTSAM_ERRORS as error:
+            return self._recover(error, new_loops)
+        return []
+
+    def _update(self) -> None:
         result = self._isam.update(self._new_factors, self._new_values, self._remove)
         indices = result.getNewFactorsIndices()
         for handle, position in self._pending_loops:
@@ -182,11 +284,125 @@ class PoseGraph:
                 self._isam.update()
             self._loops_since_update = 0
 
+    def _recover(self, error: Exception, new_loops: list[int]) -> list[int]:
+        """After a failed update: solve afresh, strengthening weak odometry and leaving out new
+        loops until a solve succeeds (see `optimize`)."""
+        why = _message(error)
+        logger.warning("iSAM2 failed (%s); solving the pose graph afresh from its last estimate", why)
+        values = self._last_estimate()
+        new_loops = [h for h in new_loops if h in self._loops]
+        floor = max(self._odometry_floor(), self._floor or 0.0)
+        weak = sum(np.linalg.eigvalsh(e[3])[-1] < floor for e in self._odometry.values())
+        strengths = [True, False] if weak else [False]  # strengthened first where it is weak
+        for strengthen, k in [(s, k) for k in range(len(new_loops) + 1) for s in strengths]:
+            odometry = self._floored_factors(floor) if strengthen else self._all_factors
+            dropped = new_loops[len(new_loops) - k:]
+            loops = [h for h in self._loops if h not in dropped]
+            factors = gtsam.NonlinearFactorGraph()
+            factors.push_back(odometry)
+            for h in loops:
+                factors.add(self._robust[h])
+            try:
+                isam, indices = self._solve(factors, values)
+            except _GTSAM_ERRORS:
+                continue
+            if strengthen:
+                self._strengthen(floor, odometry, weak, why)
+            for h in dropped:
+                self._drop(h, why)
+            self._isam = isam
+            self._loop_index = {h: indices[odometry.size() + n] for n, h in enumerate(loops)}
+            self._new_factors, self._new_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            self._pending_loops, self._remove, self._loops_since_update = [], [], 0
+            return dropped
+        tried = "afresh" + (", with its odometry strengthened" if weak else "")
+        tried += f", without its {len(new_loops)} new loop(s)" if new_loops else ""
+        raise GraphError(f"the pose graph cannot be solved ({why}), not even {tried}: it may not be anchored, or "
+                         "its odometry information is too weak or ill-conditioned (if the odometry jumped at every "
+                         "step, the scan stamps are likely wrong: give the real scan stamps, times.txt)")
+
+    def _odometry_floor(self) -> float:
+        """ODOMETRY_FLOOR times the larger of the median odometry edge's and the median loop's
+        largest information eigenvalue. Lower medians, and loops: every one added (also those
+        removed or dropped since) once there are two, so one overconfident loop does not count."""
+        def lower_median(values):
+            return np.sort(values)[(len(values) - 1) // 2] if len(values) else 0.0
+        edges = lower_median([np.linalg.eigvalsh(e[3])[-1] for e in self._odometry.values()])
+        loops = list(self._loop_scale.values()) if len(self._loop_scale) > 1 else []
+        return ODOMETRY_FLOOR * max(edges, lower_median(loops))
+
+    def _floored_factors(self, floor: float) -> gtsam.NonlinearFactorGraph:
+        """_all_factors with each odometry edge's information strengthened to `floor` (`_floored`)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for position in range(self._all_factors.size()):
+            if position in self._odometry:
+                i, j, measured, information = self._odometry[position]
+                noise = gtsam.noiseModel.Gaussian.Information(_floored(information, floor))
+                graph.add(gtsam.BetweenFactorPose3(i, j, measured, noise))
+            else:
+                graph.add(self._all_factors.at(position))
+        return graph
+
+    def _strengthen(self, floor: float, odometry: gtsam.NonlinearFactorGraph, weak: int, why: str) -> None:
+        """Keep the odometry strengthened to `floor` (`odometry`: _floored_factors(floor)), the
+        edges of now and every later one."""
+        if self._floor is None:
+            logger.warning("%d of %d odometry edges are too weak for GTSAM to solve the pose graph with its loops "
+                           "(%s): from now on every edge is strengthened to at least %g of the median edge's or "
+                           "loop's information. Edges this weak are usually down-weighted odometry jumps; if "
+                           "every step was one, the scan stamps are likely wrong or missing: give the real scan "
+                           "stamps (times.txt)", weak, len(self._odometry), why, ODOMETRY_FLOOR)
+        self._floor, self._all_factors = floor, odometry
+        self._odometry = {p: (i, j, T, _floored(info, floor)) for p, (i, j, T, info) in self._odometry.items()}
+
+    def _drop(self, handle: int, why: str) -> None:
+        factor = self._loops.pop(handle)
+        del self._robust[handle]
+        self.num_loops -= 1
+        match, query = factor.keys()
+        self.dropped_loops[handle] = f"the pose graph could not be solved with it ({why})"
+        logger.warning("loop %d->%d left out of the pose graph: GTSAM could not solve the graph with it (%s)",
+                       query, match, why)
+
+    def _solve(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+        """A fresh iSAM2 solved on `factors` from `values` (an update and the extra iterations);
+        (isam, new factor indices). A GTSAM exception, or ValueError if the estimate is not finite."""
+        isam = gtsam.ISAM2(self._params)
+        indices = isam.update(factors, values).getNewFactorsIndices()
+        for _ in range(self._extra_iterations):
+            isam.update()
+        if not np.isfinite(gtsam.utilities.extractPose3(isam.calculateEstimate())).all():
+            raise ValueError("non-finite estimate")
+        return isam, list(indices)
+
+    def _last_estimate(self) -> gtsam.Values:
+        """Every variable's last estimate: iSAM2's linearization point where it is finite (after a
+        failed update it is the last solve's), else the initial guess."""
+        theta = self._isam.getLinearizationPoint()
+        values = gtsam.Values()
+        for key in self._guesses.keys():
+            pose = theta.atPose3(key) if theta.exists(key) else None
+            ok = pose is not None and np.isfinite(pose.matrix()).all()
+            values.insert(key, pose if ok else self._guesses.atPose3(key))
+        return values
+
     def _pose3(self, key: int) -> gtsam.Pose3:
         """The current estimate of one variable (the initial guess if not yet in iSAM2)."""
         if self._new_values.exists(key):
             return self._new_values.atPose3(key)
-        return self._isam.calculateEstimatePose3(key)
+        if not self._isam.valueExists(key):
+            raise GraphError(f"keyframe {key} is not in the graph")
+        try:
+            return self._isam.calculateEstimatePose3(key)
+        except _GTSAM_ERRORS as error:  # only after a GraphError left the graph unsolved
+            raise GraphError(f"keyframe {key}: no estimate, the pose graph is not solved ({_message(error)})") from None
+
+    def _estimate(self) -> gtsam.Values:
+        """iSAM2's estimate of every variable in it."""
+        try:
+            return self._isam.calculateEstimate()
+        except _GTSAM_ERRORS as error:  # only after a GraphError left the graph unsolved
+            raise GraphError(f"no estimate, the pose graph is not solved ({_message(error)})") from None
 
     def pose(self, key: int) -> np.ndarray:
         """Current estimate of T_world_keyframe (the initial guess if not yet optimised)."""
@@ -195,7 +411,7 @@ class PoseGraph:
     def poses(self) -> dict[int, np.ndarray]:
         """All current estimates, key -> (4,4)."""
         self.optimize()
-        estimate = self._isam.calculateEstimate()
+        estimate = self._estimate()
         return {k: estimate.atPose3(k).matrix() for k in estimate.keys()}
 
     def write_g2o(self, path: Path) -> None:
@@ -206,5 +422,47 @@ class PoseGraph:
         factors.push_back(self._all_factors)
         for factor in self._loops.values():
             factors.add(factor)
-        gtsam.writeG2o(factors, self._isam.calculateEstimate(), str(tmp))
+        gtsam.writeG2o(factors, self._estimate(), str(tmp))
         tmp.replace(path)
+
+
+def _message(error: Exception) -> str:
+    """The first paragraph of a GTSAM exception's text, on one line."""
+    return " ".join(str(error).strip().split("\n\n")[0].split()) or type(error).__name__
+
+
+def _rigid(T: np.ndarray, name: str) -> np.ndarray:
+    """T as a float (4,4) array; GraphError unless it is a finite rigid transform."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise GraphError(f"{name} has shape {T.shape}, not (4, 4)")
+    if not np.isfinite(T).all():
+        raise GraphError(f"{name} is not finite")
+    R = T[:3, :3]
+    if (np.abs(R.T @ R - np.eye(3)).max() > 1e-2 or np.linalg.det(R) <= 0  # rounded text files pass
+            or np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6):
+        raise GraphError(f"{name} is not a rigid transform")
+    return T
+
+
+def _floored(information: np.ndarray, floor: float) -> np.ndarray:
+    """information scaled up so that its largest eigenvalue is at least `floor` (shape kept)."""
+    top = np.linalg.eigvalsh(information)[-1]
+    return information * (floor / top) if top < floor else information
+
+
+def _information(M: np.ndarray, name: str, what: str = "information") -> np.ndarray:
+    """M as a float (6,6) array; GraphError unless it is finite, symmetric and positive definite."""
+    M = np.asarray(M, dtype=float)
+    if M.shape != (6, 6):
+        raise GraphError(f"{name}: {what} has shape {M.shape}, not (6, 6)")
+    if not np.isfinite(M).all():
+        raise GraphError(f"{name}: {what} is not finite")
+    if np.abs(M - M.T).max() > 1e-3 * np.abs(M).max():  # an inverse is symmetric to round-off only
+        raise GraphError(f"{name}: {what} is not symmetric")
+    try:
+        np.linalg.cholesky(M)  # what GTSAM's noise model takes of it (one triangle)
+    except np.linalg.LinAlgError:
+        w = np.linalg.eigvalsh(M)
+        raise GraphError(f"{name}: {what} is not positive definite (eigenvalues {w[0]:.3g} to {w[-1]:.3g})") from None
+    return M

@@ -134,8 +134,9 @@ def test_injected_wrong_loops_do_not_reach_the_map(tmp_path):
     simulate(tmp_path / "w", seed=3, params=SimParams(num_scans=30, num_beams=16, azimuth_steps=400))
     dataset = get_dataset("kitti", tmp_path / "w", sequence="00")
     close = {"exclusion_keyframes": 3, "exclusion_seconds": 0.5}
-    clean = run_sequence(dataset, load_config(None, loop_closure=close), tmp_path / "clean", progress=False)
-    dirty = run_sequence(dataset, load_config(None, loop_closure=close, consistency={"inject_outliers": 0.5}),
+    raw = {"azimuth_timestamps": "always"}  # raw sweeps, said (30 straight scans: the check cannot tell)
+    clean = run_sequence(dataset, load_config(None, loop_closure=close, data=raw), tmp_path / "clean", progress=False)
+    dirty = run_sequence(dataset, load_config(None, loop_closure=close, data=raw, consistency={"inject_outliers": 0.5}),
                          tmp_path / "dirty", progress=False)
     rows = list(csv.DictReader(open(tmp_path / "dirty" / "loops.csv")))
     injected = [r for r in rows if r["reason"].startswith("injected")]
@@ -147,3 +148,21 @@ def test_injected_wrong_loops_do_not_reach_the_map(tmp_path):
     a = np.loadtxt(tmp_path / "clean" / "poses_kitti.txt")[:, 3::4]
     b = np.loadtxt(tmp_path / "dirty" / "poses_kitti.txt")[:, 3::4]
     assert np.abs(a - b).max() < 0.05
+
+
+def test_a_loop_the_graph_drops_is_marked_rejected():
+    gt = _route(40)
+    graph = _graph(gt)
+    cons = LoopConsistency(ConsistencyConfig(enabled=False, group_check="none"))
+    good = _loop(gt, 39, 0)
+    bad = _loop(gt, 3, 1)
+    # overconfident and degenerate: GTSAM cannot solve the system with it, the graph drops it
+    V = np.linalg.qr(np.random.default_rng(0).normal(size=(6, 6)))[0]
+    info = (V * [1e12, 1e12, 1e12, 1.0, 1.0, 1.0]) @ V.T
+    bad.result.information = 0.5 * (info + info.T)
+    assert cons.offer(graph, good) and cons.offer(graph, bad)
+    graph.optimize()
+    cons.settle(graph)
+    assert good.handle is not None and good.result.accepted
+    assert bad.handle is None and not bad.result.accepted and "dropped by the pose graph" in bad.result.reason
+    assert cons.summary()["real_out_of_graph"] == 1
