@@ -22,8 +22,10 @@ class DataConfig(Section):
     deskew: bool = Field(True, description="motion-compensate scans to mid-sweep when per-point times exist")
     azimuth_timestamps: Literal["auto", "always", "never"] = Field(
         "auto", description="derive per-point times from azimuth when the format has none (spinning "
-                            "LiDAR, sweep cut behind the sensor); auto: when the data declares it (a simulated "
-                            "world.json); always for real KITTI")
+                            "LiDAR, sweep cut behind the sensor) and deskew with them; auto: when the first "
+                            "scans fit each other clearly better so (a check on turning pairs at the start of "
+                            "a run, slam.odometry.deskew.check_sweep_distortion). Scans with per-point times "
+                            "of their own are deskewed from those, whatever this says")
     scan_rate_hz: float = Field(10.0, gt=0, description="assumed rate when the dataset has no timestamps")
 
 

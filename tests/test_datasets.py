@@ -331,13 +331,14 @@ def test_real_kitti00_scans(real_kitti00: Path) -> None:
     np.testing.assert_allclose(ds.to_gt_frame(ds.gt_poses), read_kitti_poses(tmp_path / "poses" / "00.txt"), atol=1e-9)
 
 
-def test_kitti_declares_motion_distortion_only_from_world_json(tmp_path: Path) -> None:
+def test_kitti_declares_no_motion_distortion_not_even_from_world_json(tmp_path: Path) -> None:
+    # whether KITTI scans are deskewed is decided from the scans (tests/test_deskew_decision.py):
+    # a simulator's world.json, which no real dataset has, says nothing to the reader
     seq = tmp_path / "sequences" / "00"
     (seq / "velodyne").mkdir(parents=True)
     np.ones((10, 4), np.float32).tofile(seq / "velodyne" / "000000.bin")
     (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is False  # real KITTI: not assumed
-    (seq / "world.json").write_text('{"params": {"motion_distortion": true}}')
-    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is True
-    (seq / "world.json").write_text("{not json")
-    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is False
+    assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is None
+    for text in ('{"params": {"motion_distortion": true}}', '{"params": {"motion_distortion": false}}', "{not json"):
+        (seq / "world.json").write_text(text)
+        assert get_dataset("kitti", tmp_path, sequence="00").azimuth_times is None

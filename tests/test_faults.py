@@ -17,7 +17,14 @@ from verification.verifier import Verifier
 
 TINY = SimParams(num_scans=30, num_beams=16, azimuth_steps=400)
 # loops between nearby keyframes, so a 30-scan run verifies some
-CLOSE_LOOPS = {"loop_closure": {"exclusion_keyframes": 3, "exclusion_seconds": 0.5}}
+# The simulator's sweeps are raw (not motion-compensated): said here, so that no scan-based deskew
+# check reads scans before the scan a test interrupts at (on these 30 straight scans it would not
+# find the distortion, and without deskew the tiny world closes no loop). Fast Histogram: the resume
+# test needs loops verified before scan 25, and on these 16-beam raw scans PSE-Match's geometric
+# semantics find one loop, later (issue 21).
+RAW = {"data": {"azimuth_timestamps": "always"}}
+CLOSE_LOOPS = {"loop_closure": {"exclusion_keyframes": 3, "exclusion_seconds": 0.5, "descriptor": "fast-histogram"},
+               **RAW}
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +170,7 @@ def test_resume_refuses_another_config(world, tmp_path):
     out = tmp_path / "res"
     dataset = get_dataset("kitti", world, sequence="00")
     with pytest.raises(KeyboardInterrupt):
-        run_sequence(_Failing(dataset, 5, KeyboardInterrupt()), load_config(None), out, progress=False)
+        run_sequence(_Failing(dataset, 5, KeyboardInterrupt()), load_config(None, **RAW), out, progress=False)
     from slam.errors import ConfigError
     with pytest.raises(ConfigError, match="config.yaml: the interrupted run used another config"):
         run_sequence(dataset, load_config(None, **CLOSE_LOOPS), out, progress=False, resume=True)

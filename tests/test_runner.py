@@ -35,7 +35,8 @@ def test_interrupted_run_keeps_its_results(tmp_path):
     dataset = _Interrupting(get_dataset("kitti", tmp_path / "w", sequence="00"), at=20)
     out = tmp_path / "res"
     with pytest.raises(KeyboardInterrupt):
-        run_sequence(dataset, load_config(None), out, progress=False)
+        # raw sweeps, said: no scan-based deskew check reads scans before the interruption
+        run_sequence(dataset, load_config(None, data={"azimuth_timestamps": "always"}), out, progress=False)
     assert np.loadtxt(out / "odometry_kitti.txt").shape == (20, 12)
     assert np.loadtxt(out / "poses_kitti.txt").shape == (20, 12)
     assert np.loadtxt(out / "poses_tum.txt").shape == (20, 8)

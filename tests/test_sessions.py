@@ -121,20 +121,25 @@ def test_second_session_is_placed_in_the_first_sessions_map(sessions, world):
     assert joined.num_keyframes > load_session(out / "map_a").num_keyframes
 
 
+# Single raw scans of this small 32-beam world: PSE-Match on the geometric segmenter does not find
+# them (issue 21), Scan Context does; the test is about relocalization itself, not the descriptor.
+RAW_SCANS = load_config(None, loop_closure={"descriptor": "scan-context"})
+
+
 @pytest.fixture(scope="module")
 def gt_map(world, tmp_path_factory):
     """A session mapped over scans [0, 250) with ground-truth odometry: an undistorted map."""
     out = tmp_path_factory.mktemp("gt_map")
     part = Subsequence(world, 0, 250)
     odometry = ExternalOdometry(part.gt_poses, np.ones(len(part), bool), None, [], "ground truth", "index")
-    run_sequence(part, load_config(), out / "run", progress=False, odometry=odometry, save_to=out / "map")
+    run_sequence(part, RAW_SCANS, out / "run", progress=False, odometry=odometry, save_to=out / "map")
     return load_session(out / "map")
 
 
 def test_relocalize_finds_a_turned_shifted_scan_and_is_lost_elsewhere(gt_map, world):
     from slam.simulation.places import PlaceWorld
 
-    relocalizer = Relocalizer(gt_map, load_config())
+    relocalizer = Relocalizer(gt_map, RAW_SCANS)
     town = PlaceWorld(0, params=SMALL, num_scans=len(world))
     T_world_map = town.route.pose_at(np.array([world.stamps()[0]]))[0]
     rng = np.random.default_rng(3)

@@ -7,7 +7,6 @@ Velodyne frame on load, T_velo = inv(Tr) @ T_cam @ Tr, and back by `to_gt_frame`
 """
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -101,17 +100,6 @@ def _sequence_dir(data_dir: Path, sequence: str | None) -> Path:
     return root / name
 
 
-def _declares_distortion(path: Path) -> bool:
-    """Whether a simulator's world.json says the scans are motion-distorted (sweep not compensated)."""
-    if not path.is_file():
-        return False
-    try:
-        return bool(json.loads(path.read_text()).get("params", {}).get("motion_distortion", False))
-    except (ValueError, AttributeError):
-        log.warning("%s: unreadable, assuming scans are not motion-distorted", path)
-        return False
-
-
 def read_times(path: Path, num_scans: int) -> np.ndarray | None:
     """(num_scans,) scan stamps in seconds from a times.txt (one number per line, one line per
     scan, as KITTI, SC-A-LOAM and FAST_LIO_SLAM write it), or None when there is no such file."""
@@ -129,11 +117,10 @@ def read_times(path: Path, num_scans: int) -> np.ndarray | None:
 class KittiDataset:
     """Lazy KITTI odometry sequence; Frame.points in the Velodyne frame, stamps from times.txt (s).
 
-    KITTI scans carry no per-point times. `azimuth_times` tells the pipeline whether they may be
-    derived from azimuth (a spinning sensor whose sweep is cut behind it, ground truth at
-    mid-sweep): true only when the sequence's `world.json` (written by `pse-slam simulate`) says
-    its scans are motion-distorted. For real KITTI set `data.azimuth_timestamps: always`; deskewing
-    scans that were never distorted would distort them, so nothing is assumed by default.
+    KITTI scans carry no per-point times, and the reader declares nothing about their motion
+    distortion (`azimuth_times` is None; nothing is read from a simulator's world.json either):
+    with `data.azimuth_timestamps: auto` the scans themselves decide whether they get times from
+    azimuth and are deskewed (slam.odometry.deskew.check_sweep_distortion).
     """
 
     def __init__(self, data_dir: str | Path, sequence: str | None = None, correct: bool = False):
@@ -151,7 +138,7 @@ class KittiDataset:
         self._stamps = read_times(self.seq_dir / "times.txt", len(self.scan_files))
         self.stamps_source = self.seq_dir / ("times.txt" if self._stamps is not None else "velodyne")
         self.gt_poses = self._read_gt()
-        self.azimuth_times = _declares_distortion(self.seq_dir / "world.json")
+        self.azimuth_times = None  # not declared: `auto` decides from the scans
 
     def _read_gt(self) -> np.ndarray | None:
         seq = self.seq_dir.name
