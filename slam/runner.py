@@ -14,11 +14,11 @@ from slam import geometry
 from slam.config import SlamConfig, dump_config
 from slam.datasets.base import Dataset
 from slam.errors import BadScanError, DataError, SlamError
-from slam.results.writer import ResultsWriter, results_dir
 from slam.odometry.deskew import resolve_azimuth_times
 from slam.pipeline import SlamPipeline
 from slam.results.metrics import run_metrics
 from slam.results.resume import ReplayVerifier, load_resume
+from slam.results.writer import ResultsWriter, results_dir
 from slam.session import Session, build_session, check_compatible, save_session
 from slam.timing import peak_memory_mb
 from slam.viewer.base import NullViewer, Viewer, get_viewer
