@@ -104,10 +104,10 @@ class LoopClosureBackend:
         if not np.isfinite(stamp) or (self._stamps and stamp <= self._stamps[-1]):
             raise DataError(None, f"scan {index}: stamp {stamp} s does not come after the previous one "
                                   f"({self._stamps[-1] if self._stamps else None} s)")
-        T = np.asarray(T_odom_sensor, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-2):
-            raise DataError(None, f"scan {index}: T_odom_sensor must be a finite (4,4) rigid transform")
-        T = geometry.orthonormalize(T)  # float32 or accumulated round-off
+        problem = geometry.rigid_problem(T_odom_sensor)
+        if problem is not None:
+            raise DataError(None, f"scan {index}: T_odom_sensor {problem}; it must be a finite (4,4) rigid transform")
+        T = geometry.orthonormalize(np.asarray(T_odom_sensor, dtype=float))  # float32 or accumulated round-off
         pts, keep = check_points(np.asarray(points), f"scan {index}")
         lab = None if labels is None else np.asarray(labels).reshape(-1)[keep]
         sweep = None if times is None else np.asarray(times, dtype=float).reshape(-1)[keep]

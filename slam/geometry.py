@@ -27,6 +27,20 @@ def make(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray
     return T
 
 
+def rigid_problem(T: np.ndarray, atol: float = 1e-2) -> str | None:
+    """What keeps T from being a rigid transform, in words, or None: (4,4), finite, a proper
+    rotation orthonormal within `atol` (rounded text files pass at 1e-2), bottom row 0 0 0 1."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        return f"has shape {T.shape}, not (4, 4)"
+    if not np.isfinite(T).all():
+        return "is not finite"
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > atol or np.linalg.det(R) <= 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6:
+        return "is not a rigid transform (its rotation is not orthonormal, or its last row is not 0 0 0 1)"
+    return None
+
+
 def orthonormalize(T: np.ndarray) -> np.ndarray:
     """Copy of one (4,4) or a stack (N,4,4) of transforms with each rotation projected onto SO(3)
     (the nearest proper rotation): rounded text files and chained products drift off it."""

@@ -20,6 +20,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from slam import geometry
 from slam.errors import GraphError
 
 logger = logging.getLogger(__name__)
@@ -433,16 +434,10 @@ def _message(error: Exception) -> str:
 
 def _rigid(T: np.ndarray, name: str) -> np.ndarray:
     """T as a float (4,4) array; GraphError unless it is a finite rigid transform."""
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4):
-        raise GraphError(f"{name} has shape {T.shape}, not (4, 4)")
-    if not np.isfinite(T).all():
-        raise GraphError(f"{name} is not finite")
-    R = T[:3, :3]
-    if (np.abs(R.T @ R - np.eye(3)).max() > 1e-2 or np.linalg.det(R) <= 0  # rounded text files pass
-            or np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6):
-        raise GraphError(f"{name} is not a rigid transform")
-    return T
+    problem = geometry.rigid_problem(T)
+    if problem is not None:
+        raise GraphError(f"{name} {problem}")
+    return np.asarray(T, dtype=float)
 
 
 def _floored(information: np.ndarray, floor: float) -> np.ndarray:

@@ -508,7 +508,7 @@ def read_tr(path: Path, sequence: str | None = None) -> np.ndarray:
 
 
 def _rigid(path: Path, T: np.ndarray) -> np.ndarray:
-    R = T[:3, :3]
-    if not np.all(np.isfinite(T)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
-        raise DataError(path, "Tr is not a rigid transform (its rotation is not orthonormal)")
+    problem = geometry.rigid_problem(T, atol=1e-4)
+    if problem is not None:
+        raise DataError(path, f"Tr {problem}")
     return T
