@@ -35,6 +35,14 @@ def clouds(seq: LabelledSequence, centres: range, kind: str) -> list[LabelledClo
     return [seq.local_map(k, int(kind.removeprefix("map"))) for k in centres]
 
 
+def attribute_overlap(truth: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(intersection, union) point counts per attribute (4,) of one cloud: summed over clouds, their
+    ratio is the IoU over all points."""
+    inter = np.array([np.count_nonzero((truth == a) & (pred == a)) for a in ATTRS], dtype=float)
+    union = np.array([np.count_nonzero((truth == a) | (pred == a)) for a in ATTRS], dtype=float)
+    return inter, union
+
+
 def measure(segmenter, samples: list[LabelledCloud]) -> tuple[np.ndarray, float, float]:
     """(IoU per attribute (4,), median ms per cloud, mean points per cloud)."""
     inter, union, times = np.zeros(len(ATTRS)), np.zeros(len(ATTRS)), []
@@ -42,10 +50,8 @@ def measure(segmenter, samples: list[LabelledCloud]) -> tuple[np.ndarray, float,
         t = time.perf_counter()
         pred = segmenter.segment(c.points, c.labels if segmenter.name == "labels" else None)
         times.append(time.perf_counter() - t)
-        truth = attributes_from_labels(c.labels)
-        for i, a in enumerate(ATTRS):
-            inter[i] += np.count_nonzero((truth == a) & (pred == a))
-            union[i] += np.count_nonzero((truth == a) | (pred == a))
+        i, u = attribute_overlap(attributes_from_labels(c.labels), pred)
+        inter, union = inter + i, union + u
     return inter / np.maximum(union, 1), 1e3 * float(np.median(times)), float(np.mean([len(c.points) for c in samples]))
 
 

@@ -24,6 +24,8 @@ import numpy as np
 from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, GROUND, attributes_from_labels
 from loopclosure.semantics.geometric import GeometricSegmenter
 from loopclosure.semantics.sensor import REFERENCE_FOV_DEG, REFERENCE_HEIGHT_M, fit_ground_plane
+from slam.bench.segmentation_iou import attribute_overlap
+from slam.datasets.kitti import read_bin, read_labels
 
 FIXED = {"sensor_height_m": REFERENCE_HEIGHT_M, "vertical_fov_deg": REFERENCE_FOV_DEG, "level_tilt_deg": None}
 MODES = {"fixed": FIXED, "estimated": {}, "raw estimates": {}}
@@ -46,11 +48,10 @@ def kitti(root: Path) -> None:
         for seq in seqs:
             seg = _segmenter(mode)
             for f in sorted((seq / "velodyne").glob("*.bin")):
-                pred = seg.segment(np.fromfile(f, np.float32).reshape(-1, 4)[:, :3])
-                truth = attributes_from_labels(np.fromfile(seq / "labels" / f"{f.stem}.label", np.uint32))
-                for a in range(4):
-                    inter[a] += np.count_nonzero((truth == a) & (pred == a))
-                    union[a] += np.count_nonzero((truth == a) | (pred == a))
+                points = read_bin(f)[:, :3]
+                truth = attributes_from_labels(read_labels(seq / "labels" / f"{f.stem}.label", len(points)))
+                i, u = attribute_overlap(truth, seg.segment(points))
+                inter, union = inter + i, union + u
             if mode == "estimated":
                 estimates.append((seq.name, seg.sensor.height_estimate, seg.sensor.fov_estimate, seg.state))
         iou = inter / np.maximum(union, 1)
