@@ -4,9 +4,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from scipy.spatial.transform import Rotation
 
+from slam import geometry
 from slam.errors import ConfigError
 
 
@@ -42,8 +45,35 @@ class ExternalOdometryConfig(Section):
     jump_sigma_scale: float = Field(100.0, ge=1, description="sigmas of a keyframe edge across a jump are multiplied by this")
     sigma_m: float = Field(0.3, gt=0, description="odometry uncertainty per step given to the DOM when no "
                            "covariance comes with the poses (m; KISS-ICP's threshold plays this part otherwise)")
-    use_covariance: bool = Field(True, description="keyframe edges from the summed per-step covariances when "
-                                 "the odometry provides them, else the pose_graph noise model")
+    use_covariance: bool = Field(True, description="keyframe edges from the per-step covariances, compounded "
+                                 "along the edge, when the odometry provides them, else the pose_graph noise model")
+    extrinsic: list[float] | None = Field(
+        None, description="bag odometry: T_base_lidar, the LiDAR's pose in the frame the odometry poses "
+        "(its child frame, e.g. base_link), as x y z roll pitch yaw (m, rad; R = Rz(yaw) Ry(pitch) Rx(roll), "
+        "as tf) or 16 numbers (a row-major 4x4). Default: the bag's /tf_static chain from that frame to the "
+        "clouds' frame_id; the identity when they are the same frame")
+
+    @field_validator("extrinsic")
+    @classmethod
+    def _rigid_extrinsic(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None:
+            problem = "needs 6 (x y z roll pitch yaw) or 16 (4x4) numbers" if len(v) not in (6, 16) else \
+                geometry.rigid_problem(_matrix(v))
+            if problem:
+                raise ValueError(f"extrinsic {problem}")
+        return v
+
+    def T_base_lidar(self) -> np.ndarray | None:
+        """`extrinsic` as a (4,4) T_base_lidar, or None when not given."""
+        return None if self.extrinsic is None else geometry.orthonormalize(_matrix(self.extrinsic))
+
+
+def _matrix(values: list[float]) -> np.ndarray:
+    """(4,4) of x y z roll pitch yaw (ROS/tf: R = Rz(yaw) Ry(pitch) Rx(roll)) or of 16 row-major numbers."""
+    v = np.asarray(values, dtype=float)
+    if v.size == 16:
+        return v.reshape(4, 4)
+    return geometry.make(Rotation.from_euler("xyz", v[3:]).as_matrix(), v[:3])
 
 
 class OdometryConfig(Section):

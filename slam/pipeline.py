@@ -15,6 +15,7 @@ from slam.local_maps.builders import get_local_map
 from slam.loop_closer import LoopCloser
 from slam.loops import LoopRecord
 from slam.odometry.deskew import sweep_times, to_mid_sweep, wants_deskew
+from slam.odometry.external import compound_covariance
 from slam.odometry.worker import get_odometry_worker
 from slam.pose_graph import PoseGraph, odometry_information
 from slam.session import Session
@@ -79,7 +80,7 @@ class SlamPipeline:
         self._leading_skips = 0
         self._edges: list[tuple] = []  # odometry factors of this run, replayed when it is aligned to the session
         self._unaligned: list[LoopRecord] = []  # accepted loops into the session, before alignment
-        self._step_cov = np.zeros((6, 6))  # summed step covariance since the last keyframe
+        self._step_cov = np.zeros((6, 6))  # step covariances since the last keyframe, compounded
         self._cov_complete = True
         self._jumped = False
 
@@ -135,22 +136,24 @@ class SlamPipeline:
         times (or azimuth times, see __init__) and `data.deskew`, the sweep is motion-compensated
         to its middle with `motion`, the (4,4) sensor motion over the sweep (default: the step from
         the previous pose, constant velocity). covariance: (6,6) of the step from the previous scan
-        to this one, rotation (rad) first, then translation (m); summed between keyframes into the
-        edge's noise when `odometry.external.use_covariance`. jump: the step into this scan is not
+        to this one, rotation (rad) first, then translation (m), right perturbation (GTSAM); compounded
+        between keyframes (slam.odometry.external.compound_covariance) into the edge's noise when
+        `odometry.external.use_covariance`. jump: the step into this scan is not
         to be trusted (the edge across it gets sigmas times `jump_sigma_scale`, so loops can correct
         it). sigma: the odometry uncertainty (m) the local map weighs the scan with (default: from
         the covariance, else `odometry.external.sigma_m`)."""
         ext = self.config.odometry.external
+        T_odom = np.asarray(T_odom, dtype=float)
         if covariance is not None and ext.use_covariance:
             cov = np.asarray(covariance, dtype=float).reshape(6, 6)
-            self._step_cov += cov
+            step = geometry.inv(self.odom_poses[-1]) @ T_odom if self.odom_poses else np.eye(4)
+            self._step_cov = compound_covariance(self._step_cov, step, cov)
             stated = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         else:
             self._cov_complete = False
             stated = ext.sigma_m
         sigma = stated if sigma is None or not np.isfinite(sigma) else float(sigma)
         self._jumped |= bool(jump)
-        T_odom = np.asarray(T_odom, dtype=float)
         points, times = frame.points, self._sweep_times(frame)
         if motion is None and self.odom_poses:
             motion = geometry.inv(self.odom_poses[-1]) @ T_odom
@@ -211,6 +214,7 @@ class SlamPipeline:
         if not self.odom_poses:
             self._leading_skips += 1
             return False
+        self._cov_complete = False  # the skipped step's covariance is unknown: the edge takes the noise model
         prev = self.odom_poses[-1]
         delta = geometry.inv(self.odom_poses[-2]) @ prev if len(self.odom_poses) > 1 else np.eye(4)
         self.odom_poses.append(prev @ delta)
@@ -238,7 +242,7 @@ class SlamPipeline:
         return kf
 
     def _odometry_information(self, T_rel: np.ndarray) -> np.ndarray:
-        """The edge's information: the inverse of the summed step covariances when every step had
+        """The edge's information: the inverse of the compounded step covariances when every step had
         one, else the stated noise model (sigma = floor + rate * distance, per axis); divided by
         jump_sigma_scale^2 when the odometry jumped on the way."""
         pg, ext = self.config.pose_graph, self.config.odometry.external

@@ -244,11 +244,15 @@ def test_bag_odometry_interpolated_at_cloud_stamps(tmp_path: Path, ros1: bool) -
     assert odo.association == "timestamp" and odo.valid.all() and odo.jumps == []
     assert odo.source == f"{path}:/odom"
     assert_poses(odo.poses, trajectory(scan_t))
-    # Covariances in GTSAM order: rotation (ROS rx ry rz = 4, 5, 6) first, then x y z (1, 2, 3).
-    assert odo.covariances.shape == (20, 6, 6)
-    np.testing.assert_allclose(np.diag(odo.covariances[7]), [4e-3, 5e-3, 6e-3, 1e-3, 2e-3, 3e-3])
-    assert odo.covariances[7][3, 2] == odo.covariances[7][2, 3] == pytest.approx(0.5e-3)  # x-rz
-    assert np.count_nonzero(odo.covariances[7]) == 8
+    # Step covariances (body frame, GTSAM order; tests/test_external_covariance.py checks the values):
+    # zeros at the first scan, positive definite after.
+    assert odo.covariances.shape == (20, 6, 6) and not odo.covariances[0].any()
+    assert np.linalg.eigvalsh(odo.covariances[1:]).min() > 0
+    # The messages' covariances as read: GTSAM order, rotation (ROS rx ry rz = 4, 5, 6) first, then x y z.
+    raw = read_bag_odometry(path, "/odom").covariances[7]
+    np.testing.assert_allclose(np.diag(raw), [4e-3, 5e-3, 6e-3, 1e-3, 2e-3, 3e-3])
+    assert raw[3, 2] == raw[2, 3] == pytest.approx(0.5e-3)  # x-rz
+    assert np.count_nonzero(raw) == 8
     with pytest.raises(DataError, match=r"no topic '/odometry'; odometry topics: /odom \(nav_msgs/msg/Odometry\)"):
         read_bag_odometry(path, "/odometry")
     with pytest.raises(DataError, match=r"topic /points is sensor_msgs/msg/PointCloud2, not one of"):

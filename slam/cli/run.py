@@ -87,7 +87,8 @@ def _external_odometry(dataset, data: Path, dataloader: str, cfg, path: Optional
     if topic is not None:
         if dataloader != "rosbag":
             raise ConfigError("--odometry-topic needs the rosbag dataloader (the odometry comes from the same bag)")
-        return load_bag_odometry(data, topic, len(dataset), stamps, child_frame=tf_child, **limits)
+        return load_bag_odometry(data, topic, len(dataset), stamps, child_frame=tf_child, extrinsic=ext.T_base_lidar(),
+                                 cloud_topic=getattr(dataset, "topic", None), **limits)
     to_sensor = dataset.from_gt_frame if frame == "gt" else None
     return load_odometry(path, len(dataset), stamps, match=ext.match, to_sensor=to_sensor, **limits)
 

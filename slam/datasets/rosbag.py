@@ -3,20 +3,21 @@
 DATA is a ROS 1 .bag, a folder of split ROS 1 .bag files, or a ROS 2 bag folder (or a file in
 it). Points are in the cloud's header frame (the sensor), metres. Frame.stamp and stamps() are the
 header stamps in seconds (the bag record time when a header stamp is zero). No ground truth.
-`read_bag_odometry` reads an odometry topic (Odometry, pose or tf messages) of the same bag.
+`read_bag_odometry` reads an odometry topic (Odometry, pose or tf messages) of the same bag,
+`read_static_tf` its /tf_static transforms and the clouds' frame, `tf_chain` joins frames through them.
 """
 from __future__ import annotations
 
 import logging
 import struct
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
 from slam import geometry
 from slam.datasets.base import Frame, SensorFrameTruth, check_points, checked_index, normalise_times
-from slam.errors import BadScanError, DataError, DependencyError
+from slam.errors import BadScanError, DataError, DependencyError, SlamError
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +188,9 @@ _ROS_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # ROS x y z rx ry rz -> GTSAM rx r
 def ros_covariance(values: Any) -> np.ndarray | None:
     """(6,6) covariance in GTSAM order (rotation rad first, then translation m) of a ROS pose
     covariance (36 floats, row-major, order x y z rx ry rz); None when ROS marks it unknown
-    (all zeros, or -1 first) or it is not finite."""
+    (all zeros, or -1 first) or it is not finite. Only reordered: it stays in the message's
+    header frame (the parent, e.g. odom), as ROS gives it (position error in that frame, rotation
+    error about its fixed axes); slam.odometry.external.body_covariance moves it to the body."""
     C = np.asarray(values, dtype=np.float64).reshape(6, 6)
     if not np.isfinite(C).all() or not C.any() or C[0, 0] < 0:
         return None
@@ -233,9 +236,20 @@ def _odometry_type(reader: Any, path: Path, topic: str) -> str:
     return types[topic]
 
 
-def read_bag_odometry(bag_path: str | Path, topic: str,
-                      child_frame: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """((M,) stamps s, (M,4,4) poses, (M,6,6) covariances or None) of an odometry topic of a bag.
+class BagOdometry(NamedTuple):
+    """An odometry topic's samples: stamps (M,) s, poses (M,4,4) T_parent_child, covariances (M,6,6)
+    or None (GTSAM order, in the parent frame: see ros_covariance), the child (body) frame (None when
+    the messages name none, as PoseStamped) and the parent frame, without a leading '/'."""
+
+    stamps: np.ndarray
+    poses: np.ndarray
+    covariances: np.ndarray | None
+    child_frame: str | None
+    parent_frame: str | None
+
+
+def read_bag_odometry(bag_path: str | Path, topic: str, child_frame: str | None = None) -> BagOdometry:
+    """The samples of an odometry topic of a bag.
 
     topic: nav_msgs/msg/Odometry or geometry_msgs/msg/PoseWithCovarianceStamped / PoseStamped (the
     body frame in header.frame_id), or tf2_msgs/msg/TFMessage (/tf), where child_frame is required
@@ -243,6 +257,8 @@ def read_bag_odometry(bag_path: str | Path, topic: str,
     the messages with that child_frame_id. Stamps are header stamps (record time when zero) and
     must increase; an exact repeat of the previous sample is dropped with a warning. Covariances:
     pose.covariance in GTSAM order, not rotated into another frame; None unless every pose has one.
+    Raises DataError (naming the bag and topic) for poses of several parent or child frames and
+    for messages that cannot be decoded.
     """
     path = Path(bag_path)
     reader = open_bag(path)
@@ -251,14 +267,14 @@ def read_bag_odometry(bag_path: str | Path, topic: str,
         if child_frame is not None and msgtype not in (ODOMETRY, TFMESSAGE):
             log.warning("%s: %s messages carry no child frame; ignoring child_frame %r", path, msgtype, child_frame)
         by_child = msgtype == TFMESSAGE or (msgtype == ODOMETRY and child_frame is not None)
-        rows, children, parents = [], set(), set()
-        for conn, record_ns, raw in reader.messages(connections=[c for c in reader.connections if c.topic == topic]):
-            msg = reader.deserialize(raw, conn.msgtype)
+        rows, children, parents, kept = [], set(), set(), set()
+        for record_ns, msg in _decoded(reader, path, topic):
             for child, parent, stamp_ns, pose, cov in _samples(msg, msgtype, record_ns):
                 children.add(child)
-                if not by_child or child == child_frame:
+                if not by_child or _frame(child) == _frame(child_frame):
                     rows.append((stamp_ns, pose, cov))
-                    parents.add(parent)
+                    parents.add(_frame(parent))
+                    kept.add(_frame(child))
     finally:
         reader.close()
     seen = ", ".join(sorted(c for c in children if c)) or "none"
@@ -270,10 +286,96 @@ def read_bag_odometry(bag_path: str | Path, topic: str,
         raise DataError(path, f"topic {topic} has no messages")
     if len(parents) > 1:
         raise DataError(path, f"topic {topic}: poses in several parent frames ({', '.join(sorted(parents))})")
-    return _odometry_arrays(path, topic, rows)
+    kept.discard("")
+    if len(kept) > 1:
+        raise DataError(path, f"topic {topic}: poses of several child frames ({', '.join(sorted(kept))}); "
+                        "choose one (--tf-child)")
+    stamps, poses, covs = _odometry_arrays(path, topic, rows, msgtype in (ODOMETRY, POSE_COV))
+    return BagOdometry(stamps, poses, covs, next(iter(kept), None), parents.pop() or None)
 
 
-def _odometry_arrays(path: Path, topic: str, rows: list[tuple]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _decoded(reader: Any, path: Path, topic: str) -> Iterator[tuple[int, Any]]:
+    """(record time ns, decoded message) of one topic; DataError naming bag and topic when a
+    message cannot be decoded."""
+    number = 0
+    try:
+        for conn, record_ns, raw in reader.messages(connections=[c for c in reader.connections if c.topic == topic]):
+            number += 1
+            yield record_ns, reader.deserialize(raw, conn.msgtype)
+    except SlamError:
+        raise
+    except Exception as exc:  # rosbags raises several types for a corrupt message or chunk
+        raise DataError(path, f"topic {topic}: cannot decode message {number} ({exc})") from exc
+
+
+def _frame(name: str | None) -> str:
+    """A tf frame id compared without a leading '/' (ROS 1 often writes '/base_link')."""
+    return (name or "").strip().lstrip("/")
+
+
+TF_STATIC = "/tf_static"
+
+
+def read_static_tf(bag_path: str | Path, cloud_topic: str | None = None) -> tuple[str | None, list[tuple]]:
+    """(the LiDAR frame, the static transforms) of a bag.
+
+    The LiDAR frame is the header frame_id of the first PointCloud2 on cloud_topic (default: the
+    bag's only PointCloud2 topic; None when it has several or the clouds name no frame). The static
+    transforms are every /tf_static (parent, child, T_parent_child), the last one of each pair kept.
+    Raises DataError for a cloud_topic that is not a PointCloud2 topic, a transform that is not
+    rigid (zero or non-finite quaternion or translation) or a message that cannot be decoded.
+    """
+    path = Path(bag_path)
+    reader = open_bag(path)
+    try:
+        clouds = sorted(t for t, info in reader.topics.items() if info.msgtype == POINTCLOUD2)
+        if cloud_topic is not None and cloud_topic not in clouds:
+            raise DataError(path, f"no PointCloud2 topic {cloud_topic!r}; PointCloud2 topics: {', '.join(clouds) or 'none'}")
+        cloud_topic = cloud_topic or (clouds[0] if len(clouds) == 1 else None)
+        lidar = None
+        if cloud_topic is not None:
+            lidar = next((_frame(m.header.frame_id) for _, m in _decoded(reader, path, cloud_topic)), None) or None
+        edges: dict[tuple[str, str], np.ndarray] = {}
+        if reader.topics.get(TF_STATIC) is not None and reader.topics[TF_STATIC].msgtype == TFMESSAGE:
+            for _, msg in _decoded(reader, path, TF_STATIC):
+                for tf in msg.transforms:
+                    pair = (_frame(tf.header.frame_id), _frame(tf.child_frame_id))
+                    T = _pose(tf.transform.translation, tf.transform.rotation)
+                    if T is None:
+                        raise DataError(path, f"{TF_STATIC}: transform {pair[0]} -> {pair[1]} has a zero or "
+                                        "non-finite quaternion or translation")
+                    edges[pair] = T
+    finally:
+        reader.close()
+    return lidar, [(p, c, T) for (p, c), T in edges.items()]
+
+
+def tf_chain(edges: list[tuple], source: str, target: str) -> tuple[np.ndarray, list[str]] | None:
+    """(T_source_target, the frames on the way) through transforms edges (parent, child,
+    T_parent_child), each usable either way; the identity when source is target; None when no
+    chain joins them. T_source_target is the target frame's pose in the source frame (e.g.
+    T_base_lidar), so that T_world_target = T_world_source @ T_source_target."""
+    source, target = _frame(source), _frame(target)
+    links: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for parent, child, T in edges:
+        links.setdefault(_frame(parent), []).append((_frame(child), T))
+        links.setdefault(_frame(child), []).append((_frame(parent), geometry.inv(T)))
+    found = {source: (np.eye(4), [source])}
+    queue = [source]
+    while queue:  # breadth first: the shortest chain
+        frame = queue.pop(0)
+        if frame == target:
+            return found[frame]
+        T, way = found[frame]
+        for nxt, step in links.get(frame, []):
+            if nxt not in found:
+                found[nxt] = (T @ step, way + [nxt])
+                queue.append(nxt)
+    return None
+
+
+def _odometry_arrays(path: Path, topic: str, rows: list[tuple],
+                     has_cov: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     bad = next((i for i, r in enumerate(rows) if r[1] is None), None)
     if bad is not None:
         raise DataError(path, f"topic {topic}: pose {bad + 1} has a zero or non-finite quaternion or position")
@@ -294,4 +396,7 @@ def _odometry_arrays(path: Path, topic: str, rows: list[tuple]) -> tuple[np.ndar
     if 0 < known < len(covs):
         log.warning("%s: topic %s: %d of %d poses lack a covariance; ignoring covariances", path, topic,
                     len(covs) - known, len(covs))
+    elif has_cov and not known:
+        log.warning("%s: topic %s: no pose covariance is known (all zeros, -1 or not finite); keyframe edges "
+                    "get the pose_graph noise model", path, topic)
     return stamps / 1e9, poses, np.stack(covs) if known == len(covs) else None

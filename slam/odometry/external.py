@@ -4,6 +4,12 @@ Matching is by index (pose i is scan i) or by timestamp: each scan stamp gets th
 interpolation of the two odometry samples around it (rotation along the geodesic, translation
 linear). Odometry that goes backwards in time raises DataError; a step faster than the speed
 limits is reported as an OdometryJump (and logged), never raised, so the caller can down-weight it.
+
+Covariances follow GTSAM's Pose3: tangent order rotation (rad) first, then translation (m), and
+right perturbation, T_true = T Exp(xi), so a covariance is the body frame's (as a BetweenFactor's
+noise). A pose's covariance (a bag's, absolute) becomes the covariance of the step T_a^-1 T_b
+from the previous valid scan a to each scan b (`relative_covariance`), which the pipeline
+compounds along a keyframe edge (`compound_covariance`).
 """
 from __future__ import annotations
 
@@ -43,10 +49,12 @@ class ExternalOdometry:
     poses: (N,4,4) float64, one per scan of the dataset; NaN where `valid` is False.
     valid: (N,) bool; False where no odometry covers the scan (outside its time span, or between
         samples more than max_gap_s apart).
-    covariances: (N,6,6) pose covariances in GTSAM order (rotation rad first, then translation m),
-        interpolated like the poses, or None (pose files carry none).
+    covariances: (N,6,6) covariances of the step from the previous valid scan to each scan (GTSAM
+        order and right perturbation, see the module; zeros at the first valid scan, NaN where
+        not valid), or None (pose files carry none, or the poses' covariances were unusable).
     jumps: steps between consecutive valid scans faster than the limits, in scan order.
     source: the file, or "bag:topic", for messages. association: "index" or "timestamp".
+    extrinsic: the T_base_lidar applied to a bag's poses (None for pose files).
     """
 
     poses: np.ndarray
@@ -55,6 +63,7 @@ class ExternalOdometry:
     jumps: list[OdometryJump]
     source: str
     association: str
+    extrinsic: np.ndarray | None = None
 
 
 Convert = Callable[[np.ndarray], np.ndarray]
@@ -86,28 +95,70 @@ def load_odometry(path: str | Path, num_scans: int, scan_stamps: np.ndarray | No
 
 def load_bag_odometry(bag_path: str | Path, topic: str, num_scans: int, scan_stamps: np.ndarray | None,
                       child_frame: str | None = None, *, to_sensor: Convert | None = None,
+                      extrinsic: np.ndarray | None = None, cloud_topic: str | None = None,
                       max_gap_s: float = 0.5, max_speed_mps: float = 40.0,
                       max_rot_deg_per_s: float = 180.0) -> ExternalOdometry:
     """Poses of a bag's odometry topic (see rosbag.read_bag_odometry) matched by timestamp to the
-    scans (RosbagDataset.stamps()); covariances from the messages when they all carry one (in GTSAM
-    order, not changed by to_sensor). Raises DataError without scan times, for an unknown topic or
-    child frame, stamps that do not increase, or no overlap with the scans."""
+    scans (RosbagDataset.stamps()), moved to the LiDAR: T_world_lidar = T_world_base @ T_base_lidar.
+
+    extrinsic: T_base_lidar (4,4) (`odometry.external.extrinsic`); default the bag's /tf_static
+    chain from the odometry's child frame to the clouds' frame_id (cloud_topic's, default the only
+    PointCloud2 topic), the identity when they are one frame, else the identity with one warning.
+    Covariances, when every message has one: the ROS pose covariance (header frame) turned to the
+    body (`body_covariance`), moved to the LiDAR with Ad(T_base_lidar^-1), interpolated, then made
+    the step covariances of ExternalOdometry (`step_covariances`); to_sensor does not change them.
+    Raises DataError without scan times, for an unknown topic or child frame, stamps that do not
+    increase, or no overlap with the scans."""
     from slam.datasets.rosbag import read_bag_odometry
 
     bag_path = Path(bag_path)
     scan_stamps = _scan_stamps(scan_stamps, num_scans)
     if scan_stamps is None:
         raise DataError(bag_path, f"topic {topic}: matching bag odometry needs scan times; the dataset has none")
-    stamps, poses, covs = read_bag_odometry(bag_path, topic, child_frame)
-    poses = _convert(to_sensor, poses)
+    odo = read_bag_odometry(bag_path, topic, child_frame)
+    T_base_lidar = bag_extrinsic(bag_path, odo.child_frame, extrinsic, cloud_topic)
+    poses = _convert(to_sensor, odo.poses @ T_base_lidar)
+    covs = None
+    if odo.covariances is not None:
+        covs = transport_covariance(body_covariance(odo.covariances, odo.poses), geometry.inv(T_base_lidar))
     limits = (max_speed_mps, max_rot_deg_per_s)
-    return match_by_time(bag_path, topic, stamps, poses, covs, scan_stamps, max_gap_s, limits)
+    out = match_by_time(bag_path, topic, odo.stamps, poses, covs, scan_stamps, max_gap_s, limits)
+    out.extrinsic = T_base_lidar
+    return out
+
+
+def bag_extrinsic(bag_path: Path, body_frame: str | None, extrinsic: np.ndarray | None = None,
+                  cloud_topic: str | None = None) -> np.ndarray:
+    """T_base_lidar (4,4): `extrinsic` when given, else the /tf_static chain from body_frame (the
+    odometry's child frame) to the LiDAR's frame (rosbag.read_static_tf), the identity when they
+    are the same frame; the identity with one warning when nothing joins them."""
+    from slam.datasets.rosbag import read_static_tf, tf_chain
+
+    if extrinsic is not None:
+        T = np.asarray(extrinsic, dtype=float)
+        problem = geometry.rigid_problem(T)
+        if problem:
+            raise ConfigError(f"odometry extrinsic T_base_lidar {problem}")
+        log.info("%s: odometry moved to the LiDAR with the extrinsic given (t = %s m)", bag_path, np.round(T[:3, 3], 3))
+        return geometry.orthonormalize(T)
+    lidar, edges = read_static_tf(bag_path, cloud_topic)
+    chain = None if body_frame is None or lidar is None else tf_chain(edges, body_frame, lidar)
+    if chain is not None:
+        if len(chain[1]) > 1:
+            log.info("%s: odometry moved to the LiDAR by /tf_static %s", bag_path, " -> ".join(chain[1]))
+        return chain[0]
+    why = ("the odometry's messages name no child frame" if body_frame is None else
+           "the LiDAR's frame is unknown (several PointCloud2 topics; give the cloud topic)" if lidar is None else
+           f"no /tf_static chain from {body_frame!r} to the LiDAR's {lidar!r}")
+    log.warning("%s: %s and no odometry.external.extrinsic: the odometry is taken as the LiDAR's pose", bag_path, why)
+    return np.eye(4)
 
 
 def match_by_time(path: Path, topic: str | None, stamps: np.ndarray, poses: np.ndarray, covs: np.ndarray | None,
                   scan_stamps: np.ndarray, max_gap_s: float, limits: tuple[float, float]) -> ExternalOdometry:
     """Interpolate strictly increasing odometry samples, stamps (M,) s and poses (M,4,4) (covs
-    (M,6,6) or None) of a file or a bag topic, at the scan stamps; limits: (m/s, deg/s) for jumps."""
+    (M,6,6) body-frame pose covariances, GTSAM order, or None) of a file or a bag topic, at the scan
+    stamps; limits: (m/s, deg/s) for jumps. The result's covariances are step covariances."""
     source = str(path) if topic is None else f"{path}:{topic}"
     prefix = "" if topic is None else f"topic {topic}: "
     if not _overlaps(stamps, scan_stamps):
@@ -124,11 +175,93 @@ def match_by_time(path: Path, topic: str | None, stamps: np.ndarray, poses: np.n
                     source, (~valid).sum(), len(valid), _span(stamps), max_gap_s)
     out = geometry.blend(poses[idx], poses[idx + 1], alpha)
     out[~valid] = np.nan
+    problem = None if covs is None else covariance_problem(covs)
+    if problem:
+        log.warning("%s: ignoring the odometry's covariances (%s); keyframe edges get the pose_graph noise model",
+                    source, problem)
     cov = None
-    if covs is not None:
+    if covs is not None and not problem:
         cov = (1 - alpha)[:, None, None] * covs[idx] + alpha[:, None, None] * covs[idx + 1]
-        cov[~valid] = np.nan
+        cov = step_covariances(out, valid, cov)
     return _result(source, out, valid, cov, scan_stamps, limits, "timestamp")
+
+
+# --- Covariances: GTSAM order (rotation rad, then translation m), right perturbation T Exp(xi) ---
+
+COV_FLOOR = 1e-8  # eigenvalue floor of a step covariance (rad^2, m^2): keeps its inverse finite
+_PSD_TOL = 1e-6  # a pose covariance may dip this far below zero (relative to its largest eigenvalue)
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(...,6,6) adjoint of (...,4,4) poses, GTSAM order: [[R, 0], [t^ R, R]], so that
+    T Exp(xi) T^-1 = Exp(Ad(T) xi) (gtsam.Pose3.AdjointMap)."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    hat = np.zeros(t.shape[:-1] + (3, 3))
+    hat[..., 0, 1], hat[..., 0, 2], hat[..., 1, 2] = -t[..., 2], t[..., 1], -t[..., 0]
+    hat = hat - np.swapaxes(hat, -1, -2)
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = A[..., 3:, 3:] = R
+    A[..., 3:, :3] = hat @ R
+    return A
+
+
+def transport_covariance(cov: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Ad(T) cov Ad(T)^T: the covariance of Ad(T) xi; e.g. T = T_base_lidar^-1 moves a body
+    covariance of the base to the LiDAR (T_world_lidar = T_world_base T_base_lidar)."""
+    A = adjoint(T)
+    return A @ cov @ np.swapaxes(A, -1, -2)
+
+
+def body_covariance(cov_parent: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(M,6,6) body-frame (right-perturbation) covariances of the poses T_parent_body (M,4,4) from
+    their ROS pose covariances, already in GTSAM order (rosbag.ros_covariance) but in the header
+    (parent) frame: ROS perturbs R' = Exp(dtheta) R, t' = t + dt with dtheta, dt in the parent
+    frame, which is T' = T Exp(xi) for xi = (R^T dtheta, R^T dt): Ad of the rotation R^T."""
+    R_inv = np.zeros_like(np.asarray(poses, dtype=float))
+    R_inv[..., :3, :3] = np.swapaxes(poses[..., :3, :3], -1, -2)
+    R_inv[..., 3, 3] = 1.0
+    return transport_covariance(cov_parent, R_inv)
+
+
+def relative_covariance(T_a: np.ndarray, cov_a: np.ndarray, T_b: np.ndarray, cov_b: np.ndarray,
+                        floor: float = COV_FLOOR) -> np.ndarray:
+    """Covariance of T_a^-1 T_b from the body covariances of T_a and T_b, taken independent:
+    Ad(T_b^-1 T_a) cov_a Ad(..)^T + cov_b, symmetrised, eigenvalues at least `floor`. Batched."""
+    C = transport_covariance(cov_a, geometry.inv(T_b) @ T_a) + cov_b
+    C = 0.5 * (C + np.swapaxes(C, -1, -2))
+    w, V = np.linalg.eigh(C)
+    return (V * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def compound_covariance(cov_ab: np.ndarray, T_bc: np.ndarray, cov_bc: np.ndarray) -> np.ndarray:
+    """Covariance of T_ab T_bc, independent steps: Ad(T_bc^-1) cov_ab Ad(T_bc^-1)^T + cov_bc."""
+    return transport_covariance(cov_ab, geometry.inv(T_bc)) + cov_bc
+
+
+def covariance_problem(covs: np.ndarray) -> str | None:
+    """Why a stack of (6,6) pose covariances cannot be used, in words (the first bad one), or None."""
+    for k, C in enumerate(np.asarray(covs, dtype=float)):
+        scale = np.abs(C).max() if np.isfinite(C).all() else np.nan
+        problem = ("is not finite" if not np.isfinite(scale) else "is all zeros (unknown)" if scale == 0 else
+                   "is not symmetric" if np.abs(C - C.T).max() > 1e-6 * scale else
+                   "is not positive semi-definite" if np.linalg.eigvalsh(C).min() < -_PSD_TOL * scale else None)
+        if problem:
+            return f"pose {k + 1}'s covariance {problem}"
+    return None
+
+
+def step_covariances(poses: np.ndarray, valid: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """(N,6,6) covariances of the step from the previous valid scan to each valid scan
+    (`relative_covariance`; zeros at the first, NaN where not valid) from (N,6,6) body-frame pose
+    covariances of the scans (usable ones: see covariance_problem)."""
+    scans = np.flatnonzero(valid)
+    out = np.full(covs.shape, np.nan)
+    out[scans[0]] = 0.0
+    a, b = scans[:-1], scans[1:]
+    if len(b):
+        out[b] = relative_covariance(poses[a], covs[a], poses[b], covs[b])
+    return out
 
 
 def _bracket(stamps: np.ndarray, query: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
