@@ -173,6 +173,9 @@ class PseMatchConfig(Section):
                           "[-22.5, 22.5] OS1-64, [-35, 35] Livox Avia; None: estimated (elevation percentiles)")
     level_tilt_deg: float | None = Field(5.0, ge=0, description="clouds whose ground plane is tilted more than "
                                          "this (handheld sensors) are levelled before segmentation; None: never")
+    wall_normal_z: float | None = Field(None, gt=0, le=1, description="geometric segmenter: a structure patch "
+                                        "(1 m column x 0.5 m height) whose normal has a larger |z| is not a wall but "
+                                        "an object (hedges, tree lines); e.g. 0.3 on real scans; None: off")
 
 
 class LoopClosureConfig(Section):

@@ -103,6 +103,24 @@ def test_geometric_segmenter_on_a_local_map_without_a_sensor_pattern():
     assert np.mean(pred[(truth == OBJECT) & (points[:, 2] > -1.4)] == OBJECT) > 0.9
 
 
+def test_geometric_segmenter_tells_a_hedge_from_a_facade():
+    """A facade (a vertical plane) and a hedge (points filling a 2 m deep box) of the same length
+    and height: both pass the wall rules, only the facade is flat, so only it stays STRUCTURE."""
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(-30, 30, (40_000, 2)), -1.73 + 0.01 * rng.standard_normal(40_000)])
+    facade = np.column_stack([np.full(8000, 12.0), rng.uniform(-12, -2, 8000), rng.uniform(-1.73, 3.0, 8000)])
+    hedge = np.column_stack([rng.uniform(11.0, 13.0, 8000), rng.uniform(2, 12, 8000), rng.uniform(-1.73, 3.0, 8000)])
+    points = np.vstack([ground, facade, hedge])
+    is_facade = np.repeat([False, True, False], [len(ground), len(facade), len(hedge)])
+    is_hedge = np.repeat([False, False, True], [len(ground), len(facade), len(hedge)])
+    up = points[:, 2] > -1.4
+    flat_test = get_segmenter("geometric", wall_normal_z=0.3).segment(points)
+    assert np.mean(flat_test[is_facade & up] == STRUCTURE) > 0.9
+    assert np.mean(flat_test[is_hedge & up] == OBJECT) > 0.9
+    rules_only = get_segmenter("geometric").segment(points)  # the default: without the test
+    assert np.mean(rules_only[is_hedge & up] == STRUCTURE) > 0.9
+
+
 def test_learned_segmenter_ships_small_weights_and_beats_all_ground(scan):
     from loopclosure.semantics.learned import DEFAULT_WEIGHTS
 

@@ -51,7 +51,8 @@ class PSEMatch:
     threads: torch CPU threads for inference (1 keeps it from competing with the SLAM threads).
     min_points: maps with fewer static points get an empty description (never matches).
     sensor_height_m, vertical_fov_deg (lowest, highest), level_tilt_deg: the sensor, for the geometric
-        segmenter (None: estimated from the maps; loopclosure/semantics/sensor.py).
+        segmenter (None: estimated from the maps; loopclosure/semantics/sensor.py); wall_normal_z: its
+        wall-flatness test (None: off).
     """
 
     name = "pse-match"
@@ -59,7 +60,8 @@ class PSEMatch:
 
     def __init__(self, weights: str = "default", segmenter: str = "geometric", threads: int | None = 1,
                  min_points: int = 100, sensor_height_m: float | None = None,
-                 vertical_fov_deg: tuple[float, float] | None = None, level_tilt_deg: float | None = 5.0):
+                 vertical_fov_deg: tuple[float, float] | None = None, level_tilt_deg: float | None = 5.0,
+                 wall_normal_z: float | None = None):
         import torch
 
         from loopclosure.model import load_model
@@ -74,15 +76,15 @@ class PSEMatch:
             from slam.errors import ConfigError
 
             raise ConfigError(f"vertical_fov_deg is (lowest, highest) elevation: got {tuple(vertical_fov_deg)}")
-        self.sensor = {"sensor_height_m": sensor_height_m, "vertical_fov_deg": vertical_fov_deg,
-                       "level_tilt_deg": level_tilt_deg}
+        self.geometric = {"sensor_height_m": sensor_height_m, "vertical_fov_deg": vertical_fov_deg,
+                          "level_tilt_deg": level_tilt_deg, "wall_normal_z": wall_normal_z}
         self._segmenters: dict[str, object] = {}
         self._segmenter(segmenter)  # fail early on unknown names or missing weights
         self.min_points = min_points
 
     def _segmenter(self, name: str):
         if name not in self._segmenters:
-            self._segmenters[name] = get_segmenter(name, **(self.sensor if name == "geometric" else {}))
+            self._segmenters[name] = get_segmenter(name, **(self.geometric if name == "geometric" else {}))
         return self._segmenters[name]
 
     def attributes(self, local_map: LocalMap) -> np.ndarray:

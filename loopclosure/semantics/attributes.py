@@ -37,3 +37,12 @@ _REPRESENTATIVE = np.array([40, 50, 99, 10, 0], dtype=np.uint32)
 def labels_from_attributes(attributes: np.ndarray) -> np.ndarray:
     """(N,) uint32 representative SemanticKITTI ids of attributes (N,) uint8."""
     return _REPRESENTATIVE[np.asarray(attributes, dtype=np.intp)]
+
+
+def attribute_overlap(truth: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(intersection, union) point counts per attribute GROUND..DYNAMIC (4,) of one cloud's true and
+    predicted attributes (N,): summed over clouds, their ratio is the IoU over all points (a point
+    predicted UNKNOWN counts as wrong)."""
+    inter = np.array([np.count_nonzero((truth == a) & (pred == a)) for a in range(4)], dtype=float)
+    union = np.array([np.count_nonzero((truth == a) | (pred == a)) for a in range(4)], dtype=float)
+    return inter, union

@@ -9,7 +9,9 @@
 3. Connected columns of what is left: long components that mostly reach down to the lowest band
    and up to the top of the view (a HDL-64E sees nothing above +2 degrees, so a 20 m facade 10 m
    away shows only its lowest 2 m) are STRUCTURE; the rest (poles, trunks, crowns, fences, hedges,
-   signs) is OBJECT.
+   signs) is OBJECT. With `wall_normal_z` set, structure points whose 1 m patch is not a vertical
+   surface (its normal's |z| above it) are OBJECT too: hedges and tree lines are long and high, not
+   flat. Off by default (its trade-off, real scans against synthetic maps: docs/results.md).
 Points more than 1 m below the ground are UNKNOWN.
 
 The sensor (loopclosure/semantics/sensor.py): its height above the ground (Patchwork++'s seeds,
@@ -48,7 +50,8 @@ class GeometricSegmenter:
     are levelled first (None: never); sensor_window: clouds in the running estimates (see
     `SensorModel`); radius (m) bounds the grid; ground_points: how many points Patchwork++ sees at
     most; align_step_deg: resolution of the dominant-direction search (0: off, the grid stays on the
-    sensor's axes); other lengths are metres. `sensor` holds the estimates, `state` the values the
+    sensor's axes); wall_normal_z: STRUCTURE patches whose normal has a larger |z| become OBJECT
+    (None: off); other lengths are metres. `sensor` holds the estimates, `state` the values the
     latest cloud was segmented with."""
 
     name = "geometric"
@@ -58,13 +61,14 @@ class GeometricSegmenter:
                  cell: float = 0.5, ground_band: float = 0.2, car_length: tuple[float, float] = (2.0, 6.5),
                  car_max_width: float = 3.5, structure_height: float = 4.0, structure_length: float = 4.0,
                  ceiling_margin: float = 0.35, wall_reach: float = 0.2, wall_high: float = 0.3,
-                 ground_points: int = 15_000, align_step_deg: float = 5.0):
+                 ground_points: int = 15_000, align_step_deg: float = 5.0, wall_normal_z: float | None = None):
         self.sensor = SensorModel(sensor_height_m, vertical_fov_deg, window=sensor_window)
         self.level_tilt_deg = level_tilt_deg
         self.state: SensorState | None = None
         self.ground = GroundModel(sensor_height=REFERENCE_HEIGHT_M, max_points=ground_points)
         self.radius, self.cell, self.ground_band = radius, cell, ground_band
         self.align_step_deg = align_step_deg
+        self.wall_normal_z = wall_normal_z
         self.car_length, self.car_max_width = car_length, car_max_width
         self.structure_height, self.structure_length = structure_height, structure_length
         self.wall_reach, self.wall_high = wall_reach, wall_high
@@ -89,9 +93,35 @@ class GeometricSegmenter:
         out[h < -1.0] = UNKNOWN
         above = np.flatnonzero(h >= self.ground_band)
         if len(above):
-            out[above] = self._classify_above(points[above, 2], h[above], grid.flat(ij[above]), grid,
-                                              state.fov_deg[1])
+            cells = grid.flat(ij[above])
+            out[above] = self._classify_above(points[above, 2], h[above], cells, grid, state.fov_deg[1])
+            if self.wall_normal_z is not None:
+                self._unflat_walls(points[above], h[above], cells, grid, out[above], above, out)
         return out
+
+    def _unflat_walls(self, points: np.ndarray, h: np.ndarray, cells: np.ndarray, grid: Grid,
+                      attrs: np.ndarray, index: np.ndarray, out: np.ndarray) -> None:
+        """STRUCTURE points whose patch (a 1 m column x 0.5 m of height above the ground, at least 4
+        points) is not a vertical surface (normal |z| above wall_normal_z) become OBJECT in out
+        (at rows index): a hedge or a tree line is as long and high as a facade, not as flat."""
+        s = np.flatnonzero(attrs == STRUCTURE)
+        if len(s) < 4:
+            return
+        row, col = np.divmod(cells[s], grid.size)
+        key = ((row // 2) * grid.size + col // 2) * 64 + np.clip(h[s] / 0.5, 0, 63).astype(np.int64)
+        _, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+        n = np.bincount(inv).astype(np.float64)
+        p = points[s].astype(np.float64)
+        d = p - np.stack([np.bincount(inv, weights=p[:, a]) for a in range(3)], 1)[inv] / n[inv, None]
+        C = np.empty((len(n), 3, 3))
+        for a in range(3):
+            for b in range(a, 3):
+                C[:, a, b] = C[:, b, a] = np.bincount(inv, weights=d[:, a] * d[:, b]) / n
+        flat = n >= 4
+        normal = np.linalg.eigh(C[flat].astype(np.float32) + np.float32(1e-9) * np.eye(3, dtype=np.float32))[1][:, :, 0]
+        flat[flat] = np.abs(normal[:, 2]) > self.wall_normal_z
+        out[index[s[flat[inv]]]] = OBJECT
 
     def _align(self, points: np.ndarray, sensor_height: float) -> np.ndarray:
         """The points turned about z so that the dominant wall direction runs along a grid axis.

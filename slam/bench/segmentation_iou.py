@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.semantics.attributes import ATTRIBUTE_NAMES
+from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, attribute_overlap, attributes_from_labels
 from loopclosure.semantics.base import get_segmenter
-from loopclosure.semantics.attributes import attributes_from_labels
 from slam.training.labelled import LabelledCloud, LabelledSequence
 
 ATTRS = (0, 1, 2, 3)  # ground, structure, object, dynamic
@@ -33,14 +32,6 @@ def clouds(seq: LabelledSequence, centres: range, kind: str) -> list[LabelledClo
     if kind == "scan":
         return [seq.scan(k) for k in centres]
     return [seq.local_map(k, int(kind.removeprefix("map"))) for k in centres]
-
-
-def attribute_overlap(truth: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(intersection, union) point counts per attribute (4,) of one cloud: summed over clouds, their
-    ratio is the IoU over all points."""
-    inter = np.array([np.count_nonzero((truth == a) & (pred == a)) for a in ATTRS], dtype=float)
-    union = np.array([np.count_nonzero((truth == a) | (pred == a)) for a in ATTRS], dtype=float)
-    return inter, union
 
 
 def measure(segmenter, samples: list[LabelledCloud]) -> tuple[np.ndarray, float, float]:

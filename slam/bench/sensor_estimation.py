@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, GROUND, attributes_from_labels
+from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, GROUND, attribute_overlap, attributes_from_labels
 from loopclosure.semantics.geometric import GeometricSegmenter
 from loopclosure.semantics.sensor import REFERENCE_FOV_DEG, REFERENCE_HEIGHT_M, fit_ground_plane
-from slam.bench.segmentation_iou import attribute_overlap
+from slam.bench.real_data import REAL_DATA
 from slam.datasets.kitti import read_bin, read_labels
 
 FIXED = {"sensor_height_m": REFERENCE_HEIGHT_M, "vertical_fov_deg": REFERENCE_FOV_DEG, "level_tilt_deg": None}
@@ -100,7 +100,7 @@ def keyframes(root: Path, every: int) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[3] / "shared" / "data" / "real",
+    p.add_argument("--real", type=Path, default=REAL_DATA,
                    help="the folder holding semantickitti_frames/ and fastlio2_sc-slam_keyframes/")
     p.add_argument("--every", type=int, default=10, help="keyframe scans: use every this many")
     args = p.parse_args(argv)

@@ -1,0 +1,87 @@
+"""Segmenters on real scans: per-attribute IoU on the SemanticKITTI frames, tuning and held-out split.
+
+    python -m slam.bench.real_segmentation [--real DIR] [--tuned 00 01 02 03 04 05]
+
+DIR/semantickitti_frames holds 32 real HDL-64E scans (KITTI 00-07, 4 frames each) with point
+labels. Every segmenter runs over each sequence in order (one instance per sequence: the sensor
+estimates run over a sequence, as in a SLAM run). IoU is summed over all points, as
+slam/bench/segmentation_iou.py does (UNKNOWN predictions count as wrong), for the sequences whose
+frames chose the geometric thresholds (`--tuned`; the wall-flatness threshold was chosen on them) and for the
+others, which no choice saw. Time is the median ms per scan on this process's threads.
+Rows: geometric (the default), geometric with the wall-flatness test (`wall_normal_z` 0.3, chosen
+on the tuned sequences), the learned range-image network (trained on synthetic scans only).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, attribute_overlap, attributes_from_labels
+from loopclosure.semantics.base import get_segmenter
+from slam.datasets.kitti import read_bin, read_labels
+
+TUNED = ("00", "01", "02", "03", "04", "05")
+ROWS = {"geometric": ("geometric", {}), "geometric, wall test 0.3": ("geometric", {"wall_normal_z": 0.3}),
+        "learned": ("learned", {})}
+
+
+def sequences(root: Path) -> list[Path]:
+    from slam.errors import DataError
+
+    seqs = sorted(p for p in root.iterdir() if (p / "velodyne").is_dir()) if root.is_dir() else []
+    if not seqs:
+        raise DataError(root, "no SemanticKITTI sequences here (NN/velodyne/*.bin with NN/labels/*.label)")
+    return seqs
+
+
+def measure(name: str, params: dict, seqs: list[Path]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], float]:
+    """({sequence: (intersection (4,), union (4,))}, median ms per scan) of one segmenter."""
+    per_seq, times = {}, []
+    for seq in seqs:
+        seg, inter, union = get_segmenter(name, **params), np.zeros(4), np.zeros(4)
+        for f in sorted((seq / "velodyne").glob("*.bin")):
+            points = read_bin(f)[:, :3]
+            truth = attributes_from_labels(read_labels(seq / "labels" / f"{f.stem}.label", len(points)))
+            t = time.perf_counter()
+            pred = seg.segment(points)
+            times.append(time.perf_counter() - t)
+            i, u = attribute_overlap(truth, pred)
+            inter, union = inter + i, union + u
+        per_seq[seq.name] = (inter, union)
+    return per_seq, 1e3 * float(np.median(times))
+
+
+def pooled(per_seq: dict[str, tuple[np.ndarray, np.ndarray]], names: list[str]) -> np.ndarray:
+    inter = sum((per_seq[n][0] for n in names), np.zeros(4))
+    union = sum((per_seq[n][1] for n in names), np.zeros(4))
+    return inter / np.maximum(union, 1)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from slam.bench.real_data import REAL_DATA
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--real", type=Path, default=None, help="the real-data folder (default: ../shared/data/real or $PSE_SLAM_REAL_DATA)")
+    p.add_argument("--tuned", nargs="+", default=list(TUNED), help="sequences that chose the thresholds")
+    args = p.parse_args(argv)
+    seqs = sequences((args.real or REAL_DATA) / "semantickitti_frames")
+    tuned = [s.name for s in seqs if s.name in args.tuned]
+    held = [s.name for s in seqs if s.name not in args.tuned]
+    print(f"SemanticKITTI frames: tuned on {','.join(tuned)}; held out {','.join(held)}")
+    names = [ATTRIBUTE_NAMES[a] for a in range(4)]
+    print("| segmenter | frames | " + " | ".join(names) + " | mIoU | ms/scan |\n|---|---|" + "---|" * 6)
+    for row, (name, params) in ROWS.items():
+        per_seq, ms = measure(name, params, seqs)
+        for label, group in (("tuned", tuned), ("held out", held), ("all", tuned + held)):
+            if group:
+                v = pooled(per_seq, group)
+                print(f"| {row} | {label} | " + " | ".join(f"{x:.3f}" for x in v) + f" | {v.mean():.3f} | {ms:.1f} |")
+        print(f"| {row} | per sequence mIoU | " + ", ".join(f"{n} {pooled(per_seq, [n]).mean():.2f}" for n in per_seq)
+              + " | | | | | |")
+
+
+if __name__ == "__main__":
+    main()
