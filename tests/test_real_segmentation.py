@@ -1,0 +1,29 @@
+"""The segmenters on real SemanticKITTI scans (../shared/data/real; skipped when absent)."""
+from __future__ import annotations
+
+import pytest
+
+from slam.bench.real_data import REAL_DATA
+from slam.bench.real_segmentation import TUNED, measure, pooled, sequences
+
+FRAMES = REAL_DATA / "semantickitti_frames"
+
+
+@pytest.fixture(scope="module")
+def seqs():
+    if not FRAMES.is_dir():
+        pytest.skip(f"real SemanticKITTI frames {FRAMES} absent (set PSE_SLAM_REAL_DATA)")
+    return sequences(FRAMES)
+
+
+def test_geometric_segmenter_on_real_scans_finds_the_ground_and_the_wall_test_helps(seqs):
+    """Ground is easy on real HDL-64E scans; the wall test turns hedges and tree lines to objects
+    on the sequences it was chosen on, and loses no more than a point on the held-out ones."""
+    names = [s.name for s in seqs]
+    tuned, held = [n for n in names if n in TUNED], [n for n in names if n not in TUNED]
+    plain, _ = measure("geometric", {}, seqs)
+    wall, _ = measure("geometric", {"wall_normal_z": 0.3}, seqs)
+    assert pooled(plain, names)[0] > 0.85  # ground
+    assert pooled(wall, tuned)[2] > pooled(plain, tuned)[2] + 0.1  # object
+    assert pooled(wall, tuned).mean() > pooled(plain, tuned).mean() + 0.03
+    assert pooled(wall, held).mean() > pooled(plain, held).mean() - 0.01
