@@ -178,6 +178,12 @@ class PseMatchConfig(Section):
                                         "an object (hedges, tree lines); e.g. 0.3 on real scans; None: off")
 
 
+class PseMatchScConfig(Section):
+    sc_weight: float = Field(0.5, ge=0, le=1, description="pse-match-sc: Scan Context's share of the re-ranking "
+                             "distance (each part divided by its descriptor's own threshold); the two descriptors "
+                             "take their pse_match and scan_context sections")
+
+
 class LoopClosureConfig(Section):
     enabled: bool = True
     descriptor: str = "pse-match"
@@ -185,6 +191,7 @@ class LoopClosureConfig(Section):
     m2dp: M2dpConfig = M2dpConfig()
     fast_histogram: FastHistogramConfig = FastHistogramConfig()
     pse_match: PseMatchConfig = PseMatchConfig()
+    pse_match_sc: PseMatchScConfig = PseMatchScConfig()
     num_candidates: int = Field(10, ge=1, description="nearest keys re-ranked by the full distance")
     max_verifications: int = Field(2, ge=1, description="best candidates per query sent to ICP")
     max_accepted: int | None = Field(1, ge=1, description="... stopping after this many are accepted (None: all of "
@@ -192,7 +199,7 @@ class LoopClosureConfig(Section):
                                      "map would be prepared for ICP for nothing")
     max_descriptor_distance: float | None = Field(
         None, gt=0, description="candidates farther are not verified; default: the descriptor's own "
-                                "(scan-context 0.5, pse-match 0.8)")
+                                "(scan-context 0.5, pse-match 0.8, pse-match-sc 1.0)")
     max_drift_m: float = Field(10.0, ge=0, description="candidates farther apart in the graph than this ...")
     max_drift_fraction: float = Field(0.1, ge=0, description="... plus this fraction of the path driven between "
                                       "them are not verified: no odometry drifts that far")

@@ -20,6 +20,9 @@ logger = logging.getLogger(__name__)
 
 def descriptor_params(config: LoopClosureConfig) -> dict:
     """The config section of the chosen descriptor as keyword arguments (empty if it has none)."""
+    if config.descriptor == "pse-match-sc":  # the two descriptors' own sections
+        return {"pse_match": config.pse_match.model_dump(), "scan_context": config.scan_context.model_dump(),
+                **config.pse_match_sc.model_dump()}
     section = getattr(config, config.descriptor.replace("-", "_"), None)
     return {} if section is None else section.model_dump()
 

@@ -80,3 +80,15 @@ def test_oracle_labels_only_when_asked_and_then_said(small_world, tmp_path):
     assert "ORACLE: oracle labels" in res.output
     assert json.loads((out / "metrics.json").read_text())["oracle"][0].startswith("oracle labels")
     assert "oracle labels" in (out / "report.html").read_text()
+
+
+def test_oracle_labels_named_for_every_descriptor_that_reads_them():
+    from slam.config import SlamConfig
+    from slam.results.metrics import oracle_inputs
+
+    cfg = SlamConfig()
+    assert oracle_inputs(cfg) == []
+    for descriptor in ("pse-match", "pse-match-sc"):
+        asked = cfg.model_copy(deep=True)
+        asked.loop_closure.descriptor, asked.loop_closure.pse_match.segmenter = descriptor, "labels"
+        assert oracle_inputs(asked)[0].startswith("oracle labels"), descriptor

@@ -199,3 +199,24 @@ def test_train_tiny_writes_resumable_weights(tmp_path):
     assert out.vector.shape == (32,) and np.isclose(np.linalg.norm(out.vector), 1.0, atol=1e-5)
     again = runner.invoke(app, args)  # everything done: resumes and trains nothing more
     assert again.exit_code == 0 and "resuming" in again.output and "epoch 1 " not in again.output
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped PSE-Match weights (pse-slam train)")
+def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_distances(place_maps):
+    """pse-match-sc: joint key of the two unit keys; distance = mean of the two distances over
+    their thresholds (so it lies between them); a turned map stays near itself."""
+    a, a2, b = place_maps
+    fused, pse, sc = get_descriptor("pse-match-sc"), get_descriptor("pse-match"), get_descriptor("scan-context")
+    da, db = fused.describe(a), fused.describe(b)
+    n = len(pse.describe(a).key)
+    assert np.linalg.norm(da.key[:n]) == pytest.approx(1.0, abs=1e-5)
+    assert np.linalg.norm(da.key[n:]) == pytest.approx(1.0, abs=1e-5)
+    d_pse, d_sc = pse.distance(pse.describe(a), pse.describe(b))[0], sc.distance(sc.describe(a), sc.describe(b))[0]
+    expect = 0.5 * d_pse / pse.default_max_distance + 0.5 * d_sc / sc.default_max_distance
+    assert fused.distance(da, db)[0] == pytest.approx(expect, rel=1e-5)
+    assert fused.distance(fused.describe(a2), da)[0] < fused.distance(da, db)[0]
+    T = geometry.make(geometry.rot_z(np.radians(140.0)), np.zeros(3))
+    turned = LocalMap(geometry.transform_points(T, a.points.astype(np.float64)).astype(np.float32), a.labels)
+    d_turn, yaw = fused.distance(fused.describe(turned), da)
+    assert d_turn < 0.5 * fused.distance(da, db)[0]
+    assert abs(np.angle(np.exp(1j * (yaw - np.radians(-140.0))))) < np.radians(15)

@@ -14,6 +14,7 @@ _REGISTRY: Registry[Descriptor] = Registry("descriptor", {
     "scan-context": "loopclosure.descriptors.scan_context:ScanContext",
     "m2dp": "loopclosure.descriptors.m2dp:M2dp",
     "fast-histogram": "loopclosure.descriptors.fast_histogram:FastHistogram",
+    "pse-match-sc": "loopclosure.descriptors.fused:PseMatchScanContext",
 })
 
 

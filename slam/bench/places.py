@@ -53,12 +53,14 @@ class Method:
     uses_labels: bool = False
 
 
-# The one table of benchmarked methods. Only "pse-match-labels" sees the simulator's labels; the
+# The one table of benchmarked methods. Only the "-labels" rows see the simulator's labels; the
 # others get bare points so a segmenter cannot lean on ground truth.
 METHODS: dict[str, Method] = {
     "pse-match-labels": Method("pse-match", {"segmenter": "labels"}, uses_labels=True),
     "pse-match-geometric": Method("pse-match", {"segmenter": "geometric"}),
     "pse-match-learned": Method("pse-match", {"segmenter": "learned"}),
+    "pse-match-sc-labels": Method("pse-match-sc", {"pse_match": {"segmenter": "labels"}}, uses_labels=True),
+    "pse-match-sc-geometric": Method("pse-match-sc", {"pse_match": {"segmenter": "geometric"}}),
     "scan-context": Method("scan-context"),
     "m2dp": Method("m2dp"),
     "fast-histogram": Method("fast-histogram"),

@@ -19,7 +19,7 @@ def oracle_inputs(config) -> list[str]:
     """What of the dataset's ground truth the run used, in words (empty: none, the default). Every
     output of a run names these: metrics.json ("oracle"), the report and the summary line."""
     used = []
-    if config.loop_closure.enabled and config.loop_closure.descriptor == "pse-match" \
+    if config.loop_closure.enabled and config.loop_closure.descriptor in ("pse-match", "pse-match-sc") \
             and config.loop_closure.pse_match.segmenter == "labels":
         used.append("oracle labels: the dataset's SemanticKITTI labels gave PSE-Match its point semantics "
                     "(loop_closure.pse_match.segmenter: labels)")

@@ -1,0 +1,52 @@
+"""PSE-Match re-ranked with Scan Context ("pse-match-sc"): the semantic descriptor proposes, the
+geometric one helps decide.
+
+Retrieval searches a joint key: PSE-Match's key and Scan Context's ring key, each scaled to unit
+length and concatenated, so a place either of them finds near comes up among the candidates.
+`distance` re-ranks them by the mean of the two distances, each divided by its own descriptor's
+loop threshold (so 1.0 is "at both thresholds", and a match good for one and poor for the other
+lands between). Yaw: PSE-Match's azimuth-profile estimate, Scan Context's column shift when
+PSE-Match has none. Both stay invariant to the sensor's heading.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from loopclosure.descriptors.pse_match import PSEMatch
+from loopclosure.descriptors.scan_context import ScanContext
+from loopclosure.types import Description, LocalMap
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return (v / n).astype(np.float32) if n > 0 else np.zeros_like(v, dtype=np.float32)
+
+
+class PseMatchScanContext:
+    """pse_match, scan_context: the parameters of each (the config's loop_closure.pse_match and
+    loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1)."""
+
+    name = "pse-match-sc"
+    default_max_distance = 1.0  # both parts divided by their own thresholds
+
+    def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.5):
+        if not 0.0 <= sc_weight <= 1.0:
+            from slam.errors import ConfigError
+
+            raise ConfigError(f"pse-match-sc: sc_weight must be in [0, 1], got {sc_weight}")
+        self.pse = PSEMatch(**(pse_match or {}))
+        self.sc = ScanContext(**(scan_context or {}))
+        self.sc_weight = sc_weight
+
+    def describe(self, local_map: LocalMap) -> Description:
+        p, s = self.pse.describe(local_map), self.sc.describe(local_map)
+        key = np.concatenate([_unit(p.key), _unit(s.key)])
+        return Description(np.concatenate([p.vector, s.vector]).astype(np.float32), key, (p, s))
+
+    def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
+        (qp, qs), (mp, ms) = query.extra, match.extra
+        d_pse, yaw_pse = self.pse.distance(qp, mp)
+        d_sc, yaw_sc = self.sc.distance(qs, ms)
+        w = self.sc_weight
+        d = (1 - w) * d_pse / self.pse.default_max_distance + w * d_sc / self.sc.default_max_distance
+        return float(d), yaw_pse if yaw_pse is not None else yaw_sc
