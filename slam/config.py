@@ -243,13 +243,17 @@ class VerificationConfig(Section):
     structure_max_normal_z: float = Field(0.7, gt=0, le=1, description="points with |normal z| below are structure")
     min_structure_fitness: float = Field(0.4, ge=0, le=1, description="fitness of walls/poles alone; ground aligns anywhere")
     min_points: int = Field(100, ge=1, description="maps with fewer points are rejected")
-    information_scale: float = Field(100.0, gt=0, description="GICP Hessian per inlier, times this: an "
-                                     "effective number of independent points (the raw Hessian is overconfident)")
-    min_information: float = Field(1.0, gt=0, description="eigenvalue floor of the loop information")
-    max_information: float = Field(1e5, gt=0, description="eigenvalue cap of the loop information (~3 mm, 0.2 deg)")
-    min_information_ratio: float = Field(0.003, ge=0, le=1, description="reject if the loop's translation "
-                                         "information is this ill-conditioned (smallest / largest eigenvalue): ICP "
-                                         "cannot fix one direction (corridor, a row of identical cars)")
+    covariance_inflation: float = Field(700.0, gt=0, description="the loop's covariance is this times the "
+                                        "covariance its ICP residuals give (residual variance per inlier times the "
+                                        "inverse GICP Hessian, metres and radians), as residuals of neighbouring "
+                                        "points are correlated; fitted so that loop errors match it (slam.bench.nees)")
+    covariance_floor_m: float = Field(0.005, ge=0, description="translation sigma (m) added per axis to the loop's "
+                                      "covariance, for errors the ICP residuals cannot show")
+    covariance_floor_deg: float = Field(0.01, ge=0, description="rotation sigma (deg) added likewise")
+    min_information_ratio: float = Field(0.003, ge=0, le=1, description="reject if the translation block of the "
+                                         "GICP Hessian is this ill-conditioned (smallest / largest eigenvalue, before "
+                                         "inflation and floor): ICP cannot fix one direction (corridor, a row of "
+                                         "identical cars)")
     max_correction_m: float | None = Field(None, description="reject if ICP moved this far from its guess")
     max_correction_deg: float | None = None
 
@@ -270,9 +274,6 @@ class ConsistencyConfig(Section):
     enabled: bool = Field(True, description="Mahalanobis gate: the loop must agree with the graph within "
                           "the graph's uncertainty (joint marginal of the two keyframes)")
     probability: float = Field(0.999, gt=0, lt=1, description="chi-square bound of the gate and of GNC's inliers")
-    loop_sigma_m: float = Field(0.2, gt=0, description="translation sigma added to ICP's covariance in the "
-                                "checks (ICP's own is millimetres and ignores aliasing)")
-    loop_sigma_deg: float = Field(1.0, gt=0, description="rotation sigma added likewise (deg)")
     group_check: Literal["gnc", "none"] = Field("gnc", description="loops must agree with each other: GTSAM's "
                                                  "graduated non-convexity (TLS) over every verified loop")
     readmit_factor: float = Field(4.0, ge=1, description="the group check may let in a loop the gate held back "

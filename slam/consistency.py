@@ -4,11 +4,14 @@ adds and removes loop factors (`offer`, `group_check`, `reinsert`, `force`), on 
 Two checks (config section `consistency`):
 1. Mahalanobis gate: the loop's measured relative pose must agree with the graph's current
    estimate within the graph's uncertainty (the joint marginal of the two keyframes, so drift that
-   both share cancels) plus the loop's own (ICP's covariance and a floor for aliasing).
+   both share cancels) plus the loop's own covariance.
 2. Group check: graduated non-convexity (GTSAM's GncLMOptimizer, truncated least squares) over
-   every verified loop at once, odometry as known inliers; a loop it calls an outlier leaves the
-   graph, a loop the gate held back that it calls an inlier enters, unless the gate found it far
-   off (chi-square over `readmit_factor` times the bound).
+   the verified loops at once, odometry as known inliers; a loop it calls an outlier leaves the
+   graph, a loop the gate held back that it calls an inlier enters. Loops the gate found far off
+   (chi-square over `readmit_factor` times the bound) never enter, and are left out of it.
+
+The loop's covariance is the verifier's (`VerificationResult.information`, its inverse): the
+gate, the group check and the pose graph's loop factor weigh a loop with the same matrix.
 
 For testing, `inject_outliers` offers random wrong loops alongside the real ones.
 """
@@ -23,7 +26,7 @@ from slam import geometry
 from slam.config import ConsistencyConfig
 from slam.keyframes import Keyframe
 from slam.loops import LoopRecord
-from slam.pose_graph import PoseGraph, sigmas_to_information
+from slam.pose_graph import PoseGraph
 from verification.types import VerificationResult
 
 logger = logging.getLogger(__name__)
@@ -39,7 +42,6 @@ class LoopConsistency:
     def __init__(self, config: ConsistencyConfig):
         self.config = config
         self.threshold = float(chi2.ppf(config.probability, 6))
-        self.floor = np.linalg.inv(sigmas_to_information(np.radians(config.loop_sigma_deg), config.loop_sigma_m))
         self.offered: list[LoopRecord] = []  # every loop offered with both keyframes in the graph's frame
         self.gated = self.group_rejected = self.readmitted = 0
         self._rng = np.random.default_rng([config.inject_seed, 6])
@@ -47,9 +49,15 @@ class LoopConsistency:
         self._keyframes_since_group = 0
         self._new_since_group = 0
 
+    @staticmethod
+    def information(rec: LoopRecord) -> np.ndarray:
+        """The loop's (6,6) information, rotation first: the one matrix the gate (as its inverse),
+        the group check and the graph's loop factor all use."""
+        return rec.result.information
+
     def covariance(self, rec: LoopRecord) -> np.ndarray:
-        """The loop's covariance in the checks: ICP's plus the aliasing floor."""
-        return np.linalg.inv(rec.result.information) + self.floor
+        """The loop's covariance in the gate: the inverse of `information`."""
+        return np.linalg.inv(self.information(rec))
 
     def offer(self, graph: PoseGraph, rec: LoopRecord) -> bool:
         """A verified loop in the graph's frame: into the graph if it passes the gate. True if it went in."""
@@ -100,18 +108,29 @@ class LoopConsistency:
         return (self.config.group_check != "none" and self._new_since_group > 0
                 and self._keyframes_since_group >= self.config.group_every_keyframes)
 
+    def _may_enter(self, rec: LoopRecord) -> bool:
+        """Whether the group check may have the loop in the graph: it is there, or the gate did not
+        find it far off (chi-square at most readmit_factor times the bound)."""
+        return rec.handle is not None or (rec.chi2 or 0.0) <= self.config.readmit_factor * self.threshold
+
     def group_check(self, graph: PoseGraph) -> None:
-        """GNC over every offered loop; loops it calls inliers go in (unless the gate found them
-        far off), outliers come out."""
+        """GNC over every offered loop that may be in the graph (`_may_enter`); loops it calls
+        inliers go in, outliers come out. A loop the gate found far off stays out whatever GNC
+        says, so it is not in GNC's problem either: weighed as it is (not softened), a cluster of
+        such loops, e.g. aliased one block over, could outweigh the odometry there and drag GNC's
+        solution to itself, making outliers of the right loops."""
         self._keyframes_since_group = self._new_since_group = 0
         if self.config.group_check == "none" or not self.offered:
             return
         self.settle(graph)
-        loops = [(r.match, r.query, r.result.T_match_query, np.linalg.inv(self.covariance(r))) for r in self.offered]
+        candidates = [r for r in self.offered if self._may_enter(r)]
+        if not candidates:
+            return
+        loops = [(r.match, r.query, r.result.T_match_query, self.information(r)) for r in candidates]
         weights = graph.gnc_weights(loops, self.config.probability)
-        for rec, w in zip(self.offered, weights):
+        for rec, w in zip(candidates, weights):
             inlier = w >= 0.5
-            if inlier and rec.handle is None and (rec.chi2 or 0.0) <= self.config.readmit_factor * self.threshold:
+            if inlier and rec.handle is None:
                 _insert(graph, rec)
                 rec.result.accepted = True
                 rec.result.reason = ("injected, " if rec.injected else "") + "accepted by the group check (GNC)"
@@ -166,4 +185,4 @@ def _reject(rec: LoopRecord, reason: str) -> None:
 
 
 def _insert(graph: PoseGraph, rec: LoopRecord) -> None:
-    rec.handle = graph.add_loop(rec.match, rec.query, rec.result.T_match_query, rec.result.information)
+    rec.handle = graph.add_loop(rec.match, rec.query, rec.result.T_match_query, LoopConsistency.information(rec))

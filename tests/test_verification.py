@@ -13,8 +13,8 @@ from verification.initial_guess import CHAIN, chain_guess, graph_guess, initial_
 from verification.registration import Registration
 from verification.verifier import Verifier, get_verifier, verifier_params
 
-# What these tests were written against (the config's values scale and gate the information).
-PLAIN_INFORMATION = dict(information_scale=1.0, max_information=1e4, min_information_ratio=0.0)
+# What these tests were written against: no degeneracy gate (the config's bound is tested on its own).
+PLAIN_INFORMATION = dict(min_information_ratio=0.0)
 
 
 def verifier_with(registration: Registration, **params) -> Verifier:
@@ -52,14 +52,16 @@ def test_hessian_is_rotation_first(world, match_map):
 
 def test_accepted_with_sane_information(world, match_map):
     T_true = make(rot_z(np.radians(10.0)), [1.0, 0.5, 0.0])
-    verifier = get_verifier(**{**PLAIN_INFORMATION, "min_information": 2.0, "max_information": 5e3})
+    verifier = get_verifier(**{**PLAIN_INFORMATION, "covariance_floor_m": 0.02, "covariance_floor_deg": 0.1})
     res = verifier.verify(local_map(world, T_true), match_map, initial_guesses(graph_guess(T_true, np.eye(4))))
     assert res.accepted and res.reason == "accepted" and res.initial_guess == "graph"
     assert res.fitness > 0.9 and res.rmse < 0.2 and res.overlap > 0.9
     info = res.information
     np.testing.assert_allclose(info, info.T)
-    w = np.linalg.eigvalsh(info)
-    assert w.min() >= 2.0 - 1e-6 and w.max() <= 5e3 + 1e-6
+    assert np.linalg.eigvalsh(info).min() > 0
+    sd = np.sqrt(np.diag(np.linalg.inv(info)))  # metres and radians, never under the floor
+    assert np.all(sd[3:] >= 0.02 * (1 - 1e-6)) and np.all(sd[:3] >= np.radians(0.1) * (1 - 1e-6))
+    assert sd[3:].max() < 0.5 and sd[:3].max() < np.radians(2.0)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3, 4])
@@ -160,7 +162,7 @@ def test_degenerate_registration_is_rejected():
     for points, degenerate in ((walls, True), (np.r_[walls, cross], False)):
         query, match = LocalMap((points - T[:3, 3]) @ T[:3, :3]), LocalMap(points)  # T_match_query = T
         from slam.config import VerificationConfig
-        defaults = VerificationConfig()  # the information scale and clip the ratio is measured with
+        defaults = VerificationConfig()  # the bound the Hessian's translation conditioning is held to
         res = get_verifier(defaults, min_structure_fitness=0.0).verify(query, match, initial_guesses(T))
         assert defaults.min_information_ratio > 0
         assert res.reason.startswith("degenerate") == degenerate, res.reason

@@ -2,7 +2,10 @@
 
 small_gicp linearises with a right perturbation T * exp([omega, v]) (rotation first: its factors'
 Jacobians are [R skew(p), -R]), which is GTSAM's Pose3 tangent order and retraction, so the 6x6
-Hessian it returns is already an information matrix in GTSAM order (up to scale).
+Hessian it returns is already an information matrix in GTSAM order, up to scale: small_gicp's
+GICP weights are unit-free (each point's covariance is normalised to eigenvalues 1e-3, 1, 1), so
+the estimate's covariance in metres and radians is s^2 H^-1, s^2 the residual variance in those
+weights (see `RegistrationOutput.error`, `verification.verifier.registration_covariance`).
 """
 from __future__ import annotations
 
@@ -16,6 +19,10 @@ from slam.geometry import transform_points
 logger = logging.getLogger(__name__)
 
 REGISTRATION_TYPES = ("ICP", "PLANE_ICP", "GICP")
+# Residual components one correspondence carries into the estimate: point-to-point a 3-vector,
+# point-to-plane the distance along the normal; GICP's too, as small_gicp normalises each point's
+# covariance to eigenvalues (1e-3, 1, 1): the normal distance weighs 1000 times either in-plane one.
+RESIDUAL_DIMS = {"ICP": 3, "PLANE_ICP": 1, "GICP": 1}
 
 
 @dataclass
@@ -26,7 +33,9 @@ class RegistrationOutput:
     converged: small_gicp's convergence flag of the final stage.
     H: (6,6) Gauss-Newton Hessian at T, rotation first then translation (GTSAM order), unscaled.
     num_inliers: correspondences within the final max correspondence distance.
-    error: final sum of squared (Mahalanobis for GICP) residuals / 2.
+    error: final sum of squared (Mahalanobis for GICP) residuals / 2, with the weights H was built
+        with (so 2 error / (residual_dim num_inliers - 6) is the residual variance in those units).
+    residual_dim: components of one correspondence's residual in the final stage (RESIDUAL_DIMS).
     """
 
     T: np.ndarray
@@ -34,6 +43,7 @@ class RegistrationOutput:
     H: np.ndarray
     num_inliers: int
     error: float
+    residual_dim: int = 3
 
 
 @dataclass
@@ -151,7 +161,8 @@ class Registration:
         if near < self.coarse_min_inlier_fraction:
             logger.debug("registration: %.0f%% of the source within %.1f m of the target, no overlap", 100 * near,
                          self.first_gate)
-            return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"))
+            return RegistrationOutput(T=T.copy(), converged=False, H=np.zeros((6, 6)), num_inliers=0, error=float("inf"),
+                                      residual_dim=RESIDUAL_DIMS[self.registration_type])
         result = None
         gates = self.coarse_correspondence_distances if coarse else ()
         clouds = (self.coarse(source), self.coarse(target)) if gates else None
@@ -168,6 +179,7 @@ class Registration:
         return RegistrationOutput(
             T=T.copy(), converged=bool(result.converged), H=np.asarray(result.H).copy(),
             num_inliers=int(result.num_inliers), error=float(result.error),
+            residual_dim=RESIDUAL_DIMS[self.registration_type],
         )
 
     @property

@@ -19,23 +19,27 @@ logger = logging.getLogger(__name__)
 
 
 class Verifier:
-    """ICP + acceptance gates + information matrix for one candidate.
+    """ICP + acceptance gates + covariance of the loop for one candidate.
 
     The values the config sets have no default here (nor in the stages): VerificationConfig holds
     them, and `get_verifier` builds a Verifier from it.
     registration, acceptance: the stages.
-    information_scale: the small_gicp Hessian is divided by its inlier count (so it does not grow
-        with map density) and multiplied by this.
-    min_information, max_information: eigenvalue clip of the result (rad^-2 / m^-2 mixed, GTSAM
-        order); raw Hessians of 30k points are far too confident (1e4 ~ 1 cm / 0.6 deg sigma).
+    covariance_inflation: the loop's covariance is this times `registration_covariance` (the
+        covariance the final ICP stage's residuals give if they were independent; they are not:
+        neighbouring points share the local maps' errors), plus the floor.
+    covariance_floor_m, covariance_floor_deg: a sigma per translation (m) and rotation (deg) axis
+        added (as variance) to the loop's covariance, for what the residuals cannot show.
     max_correction_m, max_correction_deg: reject when ICP moved farther than this from the guess
         it started from (None: no limit).
-    min_information_ratio: reject when the translation block of the information (as returned:
-        scaled and clipped) is this badly conditioned (smallest / largest eigenvalue): ICP cannot
+    min_information_ratio: reject when the translation block of the registration Hessian (before
+        inflation and floor) is this badly conditioned (smallest / largest eigenvalue): ICP cannot
         fix one direction (a corridor, a row of identical cars), so the loop may be off along it
         by a whole repeat (0: off).
     require_converged: reject when small_gicp did not report convergence.
     stop_on_accept: stop trying guesses at the first one that passes every gate.
+
+    The covariance (`covariance`, and its inverse as the result's `information`) is the one every
+    later stage uses: the consistency gate, the group check and the pose graph's loop factor.
     """
 
     def __init__(
@@ -43,9 +47,9 @@ class Verifier:
         registration: Registration,
         acceptance: Acceptance,
         *,
-        information_scale: float,
-        min_information: float,
-        max_information: float,
+        covariance_inflation: float,
+        covariance_floor_m: float,
+        covariance_floor_deg: float,
         max_correction_m: float | None,
         max_correction_deg: float | None,
         min_information_ratio: float,
@@ -55,9 +59,8 @@ class Verifier:
     ):
         self.registration = registration
         self.acceptance = acceptance
-        self.information_scale = information_scale
-        self.min_information = min_information
-        self.max_information = max_information
+        self.covariance_inflation = covariance_inflation
+        self.floor = np.diag([np.radians(covariance_floor_deg) ** 2] * 3 + [covariance_floor_m ** 2] * 3)
         self.max_correction_m = max_correction_m
         self.max_correction_deg = max_correction_deg
         self.min_information_ratio = min_information_ratio
@@ -79,14 +82,19 @@ class Verifier:
                 self._cache.popitem(last=False)
         return cloud
 
+    def covariance(self, out: RegistrationOutput) -> np.ndarray | None:
+        """(6,6) covariance of the loop, rotation (rad) first then translation (m): the inflated
+        `registration_covariance` plus the floor. None where the registration gives none."""
+        C = registration_covariance(out)
+        return None if C is None else self.covariance_inflation * C + self.floor
+
     def information(self, out: RegistrationOutput) -> np.ndarray:
-        """(6,6) information, rotation first, from the registration Hessian (see class docstring)."""
-        H = 0.5 * (out.H + out.H.T) * self.information_scale / max(out.num_inliers, 1)
-        if not np.all(np.isfinite(H)):
-            return np.eye(6) * self.min_information
-        w, V = np.linalg.eigh(H)
-        w = np.clip(w, self.min_information, self.max_information)
-        return (V * w) @ V.T
+        """(6,6) information, rotation first: the inverse of `covariance` (zeros where there is none)."""
+        C = self.covariance(out)
+        if C is None:
+            return np.zeros((6, 6))
+        info = np.linalg.inv(C)
+        return 0.5 * (info + info.T)
 
     def _gate(self, out: RegistrationOutput, T_guess: np.ndarray, metrics) -> tuple[bool, str]:
         ok, reason = self.acceptance.check(metrics)
@@ -99,11 +107,11 @@ class Verifier:
             return False, f"correction {dt:.2f} m > {self.max_correction_m:g} m"
         if self.max_correction_deg is not None and dr > self.max_correction_deg:
             return False, f"correction {dr:.1f} deg > {self.max_correction_deg:g} deg"
-        if self.min_information_ratio > 0:
-            w = np.linalg.eigvalsh(self.information(out)[3:, 3:])
-            ratio = w[0] / w[-1] if w[-1] > 0 else 0.0
-            if ratio < self.min_information_ratio:
-                return False, f"degenerate: translation information ratio {ratio:.4f} < {self.min_information_ratio:g}"
+        ratio = translation_conditioning(out.H)
+        if ratio < self.min_information_ratio:
+            return False, f"degenerate: translation information ratio {ratio:.4f} < {self.min_information_ratio:g}"
+        if registration_covariance(out) is None:
+            return False, "no covariance: the registration Hessian is not positive definite"
         return True, "accepted"
 
     def verify(self, query_map: LocalMap, match_map: LocalMap, guesses: list[tuple[str, np.ndarray]],
@@ -160,8 +168,39 @@ class Verifier:
             accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
-                   "num_inliers": out.num_inliers, "error": out.error, "guesses": tried},
+                   "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
+                   "translation_ratio": translation_conditioning(out.H),
+                   "registration_covariance": registration_covariance(out)},
         )
+
+
+def registration_covariance(out: RegistrationOutput) -> np.ndarray | None:
+    """(6,6) covariance of a registration's pose, rotation (rad) first then translation (m), were
+    its residuals independent: s^2 H^-1, with s^2 = 2 error / (residual_dim num_inliers - 6) the
+    variance of one residual component in the weights the Hessian H was built with (least squares'
+    unbiased estimate). Metric whatever the weights' scale: scaling them scales s^2 and H alike.
+    None where H is not positive definite (or not finite) or there are too few inliers."""
+    H = 0.5 * (np.asarray(out.H, dtype=float) + np.asarray(out.H, dtype=float).T)
+    dof = out.residual_dim * out.num_inliers - 6
+    if dof <= 0 or not np.isfinite(out.error) or not np.isfinite(H).all():
+        return None
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        return None
+    L_inv = np.linalg.inv(L)
+    return (2.0 * out.error / dof) * (L_inv.T @ L_inv)
+
+
+def translation_conditioning(H: np.ndarray) -> float:
+    """Smallest / largest eigenvalue of the translation block of a (6,6) Hessian (rotation first),
+    in [0, 1]; 0 where it is not finite or not positive. Unit-free: the same for any scale of the
+    points, the noise or the residual weights."""
+    block = np.asarray(H, dtype=float)[3:, 3:]
+    if not np.isfinite(block).all():
+        return 0.0
+    w = np.linalg.eigvalsh(0.5 * (block + block.T))
+    return float(max(w[0], 0.0) / w[-1]) if w[-1] > 0 else 0.0
 
 
 def verifier_params(config: Any = None, /, **params) -> dict[type, dict]:
