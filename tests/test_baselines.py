@@ -123,4 +123,4 @@ def test_config_section_matches_defaults(cloud, name):
     from_config = get_descriptor(name, **section).describe(LocalMap(points=cloud))
     default = get_descriptor(name).describe(LocalMap(points=cloud))
     assert np.array_equal(from_config.vector, default.vector)
-    assert LoopClosureConfig().descriptor == "pse-match"  # the baselines are opt-in
+    assert LoopClosureConfig().descriptor == "pse-match-sc"  # the baselines alone are opt-in

@@ -39,12 +39,24 @@ class PseMatchScanContext:
         self.sc_weight = sc_weight
 
     def describe(self, local_map: LocalMap) -> Description:
+        """vector: PSE-Match's then Scan Context's; extra: one flat float32 array (so sessions can
+        save it) of PSE-Match's azimuth profiles then the Scan Context matrix."""
         p, s = self.pse.describe(local_map), self.sc.describe(local_map)
         key = np.concatenate([_unit(p.key), _unit(s.key)])
-        return Description(np.concatenate([p.vector, s.vector]).astype(np.float32), key, (p, s))
+        extra = np.concatenate([np.asarray(p.extra, np.float32).ravel(), np.asarray(s.extra, np.float32).ravel()])
+        return Description(np.concatenate([p.vector, s.vector]).astype(np.float32), key, extra)
+
+    def _parts(self, d: Description) -> tuple[Description, Description]:
+        """The PSE-Match and Scan Context descriptions inside a fused one."""
+        dim, n = self.pse.cfg.dim, 2 * self.pse.cfg.grid
+        extra = np.asarray(d.extra, np.float32)
+        profiles = extra[:n].reshape(2, -1)
+        matrix = extra[n:].reshape(self.sc.num_rings, self.sc.num_sectors)
+        return (Description(d.vector[:dim], d.vector[:dim], profiles),
+                Description(d.vector[dim:], d.vector[dim:], matrix))
 
     def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
-        (qp, qs), (mp, ms) = query.extra, match.extra
+        (qp, qs), (mp, ms) = self._parts(query), self._parts(match)
         d_pse, yaw_pse = self.pse.distance(qp, mp)
         d_sc, yaw_sc = self.sc.distance(qs, ms)
         w = self.sc_weight

@@ -135,7 +135,7 @@ def demo(output: Optional[Path] = typer.Option(None, "--output", "-o", help="res
 @app.command()
 @user_errors
 def describe(data: Path = DATA_ARG, dataloader: str = LOADER_OPT, sequence: Optional[str] = SEQ_OPT,
-             topic: Optional[str] = TOPIC_OPT, descriptor: str = typer.Option("pse-match", "--descriptor"),
+             topic: Optional[str] = TOPIC_OPT, descriptor: str = typer.Option("pse-match-sc", "--descriptor"),
              output: Path = typer.Option(..., "--output", "-o", help="output .npy, one row per scan"),
              config: Optional[Path] = typer.Option(None, "--config", "-c")) -> None:
     """Compute one global descriptor per scan (rows comparable by Euclidean distance)."""
