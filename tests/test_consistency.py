@@ -133,7 +133,9 @@ def test_injected_wrong_loops_do_not_reach_the_map(tmp_path):
 
     simulate(tmp_path / "w", seed=3, params=SimParams(num_scans=30, num_beams=16, azimuth_steps=400))
     dataset = get_dataset("kitti", tmp_path / "w", sequence="00")
-    close = {"exclusion_keyframes": 3, "exclusion_seconds": 0.5}
+    # pse-match: in this 30-scan 16-beam world its one candidate under its threshold (0.77 < 0.8) is the
+    # loop to plant wrong copies of; pse-match-sc puts every candidate here above its own (1.18-1.27)
+    close = {"exclusion_keyframes": 3, "exclusion_seconds": 0.5, "descriptor": "pse-match"}
     raw = {"azimuth_timestamps": "always"}  # raw sweeps, said (30 straight scans: the check cannot tell)
     clean = run_sequence(dataset, load_config(None, loop_closure=close, data=raw), tmp_path / "clean", progress=False)
     dirty = run_sequence(dataset, load_config(None, loop_closure=close, data=raw, consistency={"inject_outliers": 0.5}),

@@ -137,7 +137,7 @@ def test_config_fields_reach_the_segmenter():
     from slam.loop_closer import descriptor_params
     from loopclosure.descriptors.pse_match import PSEMatch
 
-    config = LoopClosureConfig(pse_match=PseMatchConfig(sensor_height_m=1.2, vertical_fov_deg=[-35, 35],
+    config = LoopClosureConfig(descriptor="pse-match", pse_match=PseMatchConfig(sensor_height_m=1.2, vertical_fov_deg=[-35, 35],
                                                         level_tilt_deg=None))
     desc = PSEMatch(**descriptor_params(config))
     seg = desc._segmenter("geometric")
