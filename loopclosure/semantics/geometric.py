@@ -118,10 +118,10 @@ class GeometricSegmenter:
         for a in range(3):
             for b in range(a, 3):
                 C[:, a, b] = C[:, b, a] = np.bincount(inv, weights=d[:, a] * d[:, b]) / n
-        flat = n >= 4
-        normal = np.linalg.eigh(C[flat].astype(np.float32) + np.float32(1e-9) * np.eye(3, dtype=np.float32))[1][:, :, 0]
-        flat[flat] = np.abs(normal[:, 2]) > self.wall_normal_z
-        out[index[s[flat[inv]]]] = OBJECT
+        not_wall = n >= 4  # patches with a normal, then those whose normal is not horizontal
+        normal = np.linalg.eigh(C[not_wall].astype(np.float32) + np.float32(1e-9) * np.eye(3, dtype=np.float32))[1][:, :, 0]
+        not_wall[not_wall] = np.abs(normal[:, 2]) > self.wall_normal_z
+        out[index[s[not_wall[inv]]]] = OBJECT
 
     def _align(self, points: np.ndarray, sensor_height: float) -> np.ndarray:
         """The points turned about z so that the dominant wall direction runs along a grid axis.
