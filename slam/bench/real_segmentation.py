@@ -16,11 +16,12 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, attribute_overlap, attributes_from_labels
-from loopclosure.semantics.base import get_segmenter
+from loopclosure.semantics.base import Segmenter, get_segmenter
 from slam.datasets.kitti import read_bin, read_labels
 
 TUNED = ("00", "01", "02", "03", "04", "05")
@@ -38,10 +39,17 @@ def sequences(root: Path) -> list[Path]:
 
 
 def measure(name: str, params: dict, seqs: list[Path]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], float]:
-    """({sequence: (intersection (4,), union (4,))}, median ms per scan) of one segmenter."""
-    per_seq, times = {}, []
+    """({sequence: (intersection (4,), union (4,))}, median ms per scan) of one registered segmenter."""
+    per_seq, ms, _ = measure_with(lambda: get_segmenter(name, **params), seqs)
+    return per_seq, ms
+
+
+def measure_with(make: Callable[[], Segmenter], seqs: list[Path]) -> tuple[dict, float, dict[str, Segmenter]]:
+    """`measure` with a fresh segmenter from make() per sequence; also {sequence: that segmenter}
+    after its last scan (its running sensor estimates)."""
+    per_seq, times, used = {}, [], {}
     for seq in seqs:
-        seg, inter, union = get_segmenter(name, **params), np.zeros(4), np.zeros(4)
+        seg, inter, union = make(), np.zeros(4), np.zeros(4)
         for f in sorted((seq / "velodyne").glob("*.bin")):
             points = read_bin(f)[:, :3]
             truth = attributes_from_labels(read_labels(seq / "labels" / f"{f.stem}.label", len(points)))
@@ -50,8 +58,8 @@ def measure(name: str, params: dict, seqs: list[Path]) -> tuple[dict[str, tuple[
             times.append(time.perf_counter() - t)
             i, u = attribute_overlap(truth, pred)
             inter, union = inter + i, union + u
-        per_seq[seq.name] = (inter, union)
-    return per_seq, 1e3 * float(np.median(times))
+        per_seq[seq.name], used[seq.name] = (inter, union), seg
+    return per_seq, 1e3 * float(np.median(times)), used
 
 
 def pooled(per_seq: dict[str, tuple[np.ndarray, np.ndarray]], names: list[str]) -> np.ndarray:

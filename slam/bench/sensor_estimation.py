@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, GROUND, attribute_overlap, attributes_from_labels
+from loopclosure.semantics.attributes import ATTRIBUTE_NAMES, GROUND
 from loopclosure.semantics.geometric import GeometricSegmenter
 from loopclosure.semantics.sensor import REFERENCE_FOV_DEG, REFERENCE_HEIGHT_M, fit_ground_plane
 from slam.bench.real_data import REAL_DATA
-from slam.datasets.kitti import read_bin, read_labels
+from slam.bench.real_segmentation import measure_with, pooled, sequences
 
 FIXED = {"sensor_height_m": REFERENCE_HEIGHT_M, "vertical_fov_deg": REFERENCE_FOV_DEG, "level_tilt_deg": None}
 MODES = {"fixed": FIXED, "estimated": {}, "raw estimates": {}}
@@ -39,22 +39,15 @@ def _segmenter(mode: str) -> GeometricSegmenter:
 
 
 def kitti(root: Path) -> None:
-    seqs = sorted(p for p in root.iterdir() if (p / "velodyne").is_dir())
+    seqs = sequences(root)
     print(f"SemanticKITTI: {sum(len(list((s / 'velodyne').glob('*.bin'))) for s in seqs)} scans, {len(seqs)} sequences")
     print("| constants | ground | structure | object | dynamic | mIoU |\n|---|---|---|---|---|---|")
     estimates = []
     for mode in MODES:
-        inter, union = np.zeros(4), np.zeros(4)
-        for seq in seqs:
-            seg = _segmenter(mode)
-            for f in sorted((seq / "velodyne").glob("*.bin")):
-                points = read_bin(f)[:, :3]
-                truth = attributes_from_labels(read_labels(seq / "labels" / f"{f.stem}.label", len(points)))
-                i, u = attribute_overlap(truth, seg.segment(points))
-                inter, union = inter + i, union + u
-            if mode == "estimated":
-                estimates.append((seq.name, seg.sensor.height_estimate, seg.sensor.fov_estimate, seg.state))
-        iou = inter / np.maximum(union, 1)
+        per_seq, _, used = measure_with(lambda: _segmenter(mode), seqs)
+        if mode == "estimated":
+            estimates = [(n, seg.sensor.height_estimate, seg.sensor.fov_estimate, seg.state) for n, seg in used.items()]
+        iou = pooled(per_seq, list(per_seq))
         print(f"| {mode} | " + " | ".join(f"{v:.4f}" for v in iou) + f" | {iou.mean():.4f} |")
     for name, h, fov, st in estimates:
         print(f"  seq {name}: estimated height {h:.3f} m, band {fov[0]:.1f}..{fov[1]:.2f} deg; "
