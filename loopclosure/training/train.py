@@ -121,6 +121,7 @@ class Trainer:
         self.rng = np.random.default_rng([cfg.seed, self.rank])
         self.miners = [TupleMiner(s, cfg.positive_m, cfg.negative_m, self.rng, cfg.hard_pool) for s in train_sets]
         self.epoch, self.history, self.best = 0, [], -1.0
+        self.init_weights = init_weights
         self.progress = progress and self.rank == 0
 
     # -- checkpoints -------------------------------------------------------------------------
@@ -222,6 +223,17 @@ class Trainer:
         sizes = np.array([len(m.anchors) for m in self.miners], dtype=float)
         weights = sizes / sizes.sum()
         steps = self.steps_per_rank
+        if self.epoch == 0 and not self.history and self.init_weights is not None and self.val_set is not None \
+                and self.rank == 0:
+            # the starting weights' validation, as "epoch 0": a fine-tune that never beats it keeps them
+            record = {"epoch": 0, **self.validate()}
+            self.history.append(record)
+            print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()),
+                  flush=True)
+            self.best = record.get("recall@1", -1.0)
+            save_model(self.out_dir / "best.pt", self.model, {**(meta or {}), "train": self.cfg.model_dump(),
+                                                               "epoch": 0, "validation": record})
+            self.save_checkpoint()
         while self.epoch < self.cfg.epochs:
             t0 = time.time()
             if self.epoch > 0:

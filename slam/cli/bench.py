@@ -20,6 +20,8 @@ def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", h
                  shifts: Optional[str] = typer.Option(None, help="query shifts, m (default 0,2,4,6,8,10)"),
                  turns: Optional[str] = typer.Option(None, help="query turns, deg (default 0,45,90,135,180)"),
                  max_places: Optional[int] = typer.Option(None, "--max-places", help="places per world (default all)"),
+                 world: str = typer.Option("town", "--world", help="world family of the seeds: town, suburb, "
+                                           "industrial (or an aliasing world)"),
                  methods: Optional[str] = typer.Option(None, help="comma-separated method names (default all)"),
                  local_maps: Optional[str] = typer.Option(
                      None, "--local-maps", help="compare local-map kinds on drive passes with traffic, e.g. "
@@ -31,10 +33,17 @@ def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", h
     """Place-recognition recall@1/@10/@1% per (shift, turn) cell on unseen synthetic worlds, as the paper."""
     import time
 
-    from slam.bench.places import make_setup, resolve_methods, run_bench
+    from typing import get_args
 
+    from slam.bench.places import make_setup, resolve_methods, run_bench
+    from slam.errors import ConfigError
+    from slam.simulation.params import SimParams, WorldKind
+
+    if world not in get_args(WorldKind):
+        raise ConfigError(f"unknown world {world!r} (one of {', '.join(get_args(WorldKind))})")
+    sim = {} if world == "town" else {"sim": SimParams(world=world)}
     setup = make_setup(quick, seeds=csv_list(seeds, int), spacing_m=spacing, shifts_m=csv_list(shifts),
-                       turns_deg=csv_list(turns), max_places=max_places, local_maps=csv_list(local_maps, str))
+                       turns_deg=csv_list(turns), max_places=max_places, local_maps=csv_list(local_maps, str), **sim)
     names = resolve_methods(quick, csv_list(methods, str))
     output = output or Path("results/bench_places") / time.strftime("%Y%m%d_%H%M%S")
     result = run_bench(setup, names, output, resume=resume, progress=progress)

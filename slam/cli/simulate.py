@@ -15,8 +15,10 @@ def simulate(output: Path = typer.Argument(..., help="folder to write the KITTI-
              seed: int = typer.Option(0, help="world seed (same seed, same bytes)"),
              scans: Optional[int] = typer.Option(None, help="number of scans (default: the full route)"),
              traffic: int = typer.Option(0, help="moving cars on the route (half oncoming, half ahead)"),
-             world: str = typer.Option("town", "--world", help="town, or a perceptual-aliasing world: repeated "
-                                                              "(identical blocks), corridor or car_park"),
+             world: str = typer.Option("town", "--world", help="town, another world family (suburb, "
+                                                              "industrial: slam/simulation/families.py), or a "
+                                                              "perceptual-aliasing world: repeated (identical "
+                                                              "blocks), corridor or car_park"),
              along: Optional[Path] = typer.Option(
                  None, "--along", help="lay the world along this KITTI pose file (left-camera frame, e.g. a "
                                        "ground truth) and drive it, instead of the town and its route"),

@@ -16,8 +16,12 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
           weights_out: Optional[Path] = typer.Option(None, "--weights-out", help="copy the best weights here "
                                                      "(loopclosure/weights/pse_match.pt ships with the package)"),
           config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of TrainConfig fields"),
-          worlds: str = typer.Option("100-107", help="training world seeds (never >= 1000: the benchmark's)"),
-          val_world: Optional[int] = typer.Option(900, "--val-world", help="validation world seed (recall each epoch)"),
+          worlds: str = typer.Option("100-107", help="training world seeds (never >= 1000: the benchmark's); a "
+                                     "FAMILY: prefix picks another world family, e.g. 100-103,suburb:100-103"),
+          single_scans: str = typer.Option("", "--single-scans", help="worlds (same syntax) whose single scans "
+                                           "are used as well, as `describe` gets them"),
+          val_world: Optional[str] = typer.Option("900", "--val-world", help="validation world seed (recall each "
+                                                  "epoch), FAMILY:SEED for another family"),
           sequence: list[Path] = typer.Option([], "--sequence", help="KITTI-layout sequence folder with ground "
                                               "truth (and labels/), used as well as / instead of worlds"),
           segmenters: str = typer.Option("labels", help="attribute sources of the training grids, comma-separated"),
@@ -41,16 +45,17 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
         cfg = TrainConfig(**fields)
     except (OSError, yaml.YAMLError, ValueError) as e:
         raise ConfigError(f"{config}: {e}") from None
-    seeds = int_ranges(worlds)
-    if any(s >= 1000 for s in seeds) or (val_world is not None and val_world >= 1000):
+    chosen = family_worlds(worlds) + [(kind, seed, True) for kind, seed, _ in family_worlds(single_scans)]
+    val = family_worlds(val_world)[0] if val_world else None
+    if any(seed >= 1000 for _, seed, _ in chosen + ([val] if val else [])):
         raise ConfigError("seeds >= 1000 belong to the place-recognition benchmark; train on others")
-    recipe = WorldRecipe()
+    base = WorldRecipe()
     if tiny:
-        recipe = TINY_RECIPE
+        base = TINY_RECIPE
         cfg = cfg.model_copy(update={"epochs": 2, "steps_per_epoch": 3, "batch": 4, "negatives": 1, "network": {
             "grid": 24, "channels": (4, 4), "resolutions": (24, 12), "bandwidths": (12, 6), "clusters": 4,
             "dim": 32, **cfg.network}})
-        seeds = seeds[:2]
+        chosen = chosen[:2]
     if refine:
         init = init or Path("default")
         cfg = cfg.model_copy(update={"lr": cfg.lr / 4})
@@ -76,27 +81,54 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
 
     sets = []
     for name in (s.strip() for s in segmenters.split(",") if s.strip()):
-        sets += [place_set(world_cache(cache, s, recipe, report), name, net.grid, net.max_range, net.zoom, report)
-                 for s in seeds]
+        sets += [place_set(world_cache(cache, seed, world_recipe(base, kind, single), report), name, net.grid,
+                           net.max_range, net.zoom, report) for kind, seed, single in chosen]
         sets += [sequence_place_set(p, name, net.grid, net.max_range, net.zoom, progress=report) for p in sequence]
     if refine:
         sets = sets[:2]
     if not sets:
         raise ConfigError("nothing to train on: give --worlds or --sequence")
-    val = None
-    if val_world is not None:
-        val = place_set(world_cache(cache, val_world, recipe, report), segmenters.split(",")[0].strip(),
-                        net.grid, net.max_range, net.zoom, report)
+    val_set = None
+    if val is not None:
+        val_set = place_set(world_cache(cache, val[1], world_recipe(base, val[0], False), report),
+                            segmenters.split(",")[0].strip(), net.grid, net.max_range, net.zoom, report)
     typer.echo(f"training on {len(sets)} place sets ({sum(len(s) for s in sets)} maps), "
-               f"validating on {'world %d' % val_world if val is not None else 'nothing'}")
-    trainer = Trainer(cfg, sets, val, out, init_weights=init, progress=progress)
+               f"validating on {'%s world %d' % val[:2] if val is not None else 'nothing'}")
+    trainer = Trainer(cfg, sets, val_set, out, init_weights=init, progress=progress)
     meta = {"command": "pse-slam train " + " ".join(f"{k}={v}" for k, v in dict(
-        worlds=worlds, val_world=val_world, segmenters=segmenters, refine=refine, tiny=tiny).items()),
-            "recipe": recipe.__dict__}
+        worlds=worlds, single_scans=single_scans, val_world=val_world, segmenters=segmenters, refine=refine,
+        tiny=tiny).items()), "recipe": base.__dict__}
     history = trainer.run(resume=resume, weights_out=weights_out, meta=meta)
     if history:
         typer.echo(f"best validation: {trainer.best:.3f}; weights: {out / 'best.pt'}"
                    + (f" -> {weights_out}" if weights_out else ""))
+
+
+def family_worlds(text: str) -> list[tuple[str, int, bool]]:
+    """'100-101,suburb:100-102' -> [("town", 100, False), ..., ("suburb", 102, False)]: a FAMILY: prefix
+    holds until the next one."""
+    from typing import get_args
+
+    from slam.errors import ConfigError
+    from slam.simulation.params import WorldKind
+
+    out, kind = [], "town"
+    for part in filter(None, (p.strip() for p in (text or "").split(","))):
+        if ":" in part:
+            kind, _, part = part.partition(":")
+            if kind not in get_args(WorldKind):
+                known = ", ".join(get_args(WorldKind))
+                raise ConfigError(f"unknown world family {kind!r} in {text!r} (one of {known})")
+        out += [(kind, seed, False) for seed in int_ranges(part)]
+    return out
+
+
+def world_recipe(base, kind: str, single_scan: bool):
+    """The recipe of one training world: base, with the family and (single_scan) one scan per map."""
+    from dataclasses import replace
+
+    over = dict(base.sim_overrides, **({} if kind == "town" else {"world": kind}))
+    return replace(base, sim_overrides=over, **({"scan_offsets_m": (0.0,)} if single_scan else {}))
 
 
 @app.command("train-segmenter")

@@ -11,6 +11,7 @@ import numpy as np
 
 CAR, ROAD, SIDEWALK, BUILDING, FENCE, VEGETATION, TRUNK, TERRAIN, POLE, SIGN = 10, 40, 48, 50, 51, 70, 71, 72, 80, 81
 PARKING = 44  # the car park's parking rows (aliasing.py)
+OTHER_STRUCTURE = 52  # containers and roof plant of the industrial world (families.py)
 
 
 @dataclass

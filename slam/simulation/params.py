@@ -5,7 +5,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
-WorldKind = Literal["town", "repeated", "corridor", "car_park"]
+WorldKind = Literal["town", "suburb", "industrial", "repeated", "corridor", "car_park"]
 # Defaults of the aliasing worlds (aliasing.py), used for the fields a SimParams(world=...) does not set.
 WORLD_PRESETS: dict[str, dict[str, Any]] = {
     # 4 x 4 blocks of one size (one block drawn from [block_min_m, block_max_m])
@@ -16,6 +16,19 @@ WORLD_PRESETS: dict[str, dict[str, Any]] = {
                  "revisit_edges": 1, "terrain_amplitude_m": 0.0, "margin_trees": 0, "building_min_height_m": 10.0,
                  "building_max_height_m": 10.0, "pole_spacing_m": 120.0, "sign_probability": 0.0,
                  "street_tree_probability": 0.0, "parking_side_probability": 0.0},
+    # other world families (families.py): a vegetated suburb of narrow streets and low houses, hillier
+    "suburb": {"road_width_m": 9.0, "sidewalk_width_m": 1.8, "block_min_m": 60.0, "block_max_m": 110.0,
+               "lot_min_m": 14.0, "lot_max_m": 24.0, "terrain_amplitude_m": 1.5, "terrain_wavelength_m": 90.0,
+               "margin_trees": 300, "street_tree_probability": 0.85, "pole_spacing_m": 40.0,
+               "sign_probability": 0.3, "parking_side_probability": 0.4, "car_occupancy": 0.45},
+    # an industrial estate: wide roads driven faster, big lots of warehouses, yards and tall fences, few
+    # trees; the shorter walk (3 explore edges, 1-edge revisits) keeps revisits inside 1200 scans
+    "industrial": {"blocks_x": 3, "blocks_y": 3, "road_width_m": 20.0, "sidewalk_width_m": 2.5,
+                   "block_min_m": 90.0, "block_max_m": 130.0, "lot_min_m": 30.0, "lot_max_m": 70.0,
+                   "speed_mps": 12.0, "explore_edges": 3, "revisit_edges": 1,
+                   "terrain_amplitude_m": 0.3, "margin_trees": 60, "street_tree_probability": 0.15,
+                   "pole_spacing_m": 45.0, "sign_probability": 0.6, "parking_side_probability": 0.35,
+                   "corner_radius_m": 14.0},
     # 3 x 5 blocks of parking rows between 7 m aisles; poles every ~pole_spacing_m; slower, tighter turns
     "car_park": {"blocks_x": 3, "blocks_y": 5, "block_min_m": 52.0, "block_max_m": 52.0, "road_width_m": 7.0,
                  "terrain_amplitude_m": 0.0, "margin_trees": 0, "pole_spacing_m": 26.0, "speed_mps": 6.0,

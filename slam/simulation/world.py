@@ -24,7 +24,15 @@ log = logging.getLogger(__name__)
 
 def build_world(params: SimParams, seed: int) -> World:
     """The town for a seed: different seeds give different block sizes, buildings and furniture; or, with
-    params.world other than "town", that aliasing world (aliasing.py)."""
+    params.world other than "town", that world family (families.py: suburb, industrial) or aliasing
+    world (aliasing.py)."""
+    if params.world in ("suburb", "industrial"):
+        from slam.simulation.families import build_family_world
+
+        world = build_family_world(params, seed)
+        log.info("%s world: %d static triangles, %d car slots", params.world, len(world.static.triangles),
+                 len(world.car_slots))
+        return world
     if params.world != "town":
         from slam.simulation.aliasing import build_aliasing_world
 
