@@ -260,10 +260,23 @@ class VerificationConfig(Section):
 
 
 class PoseGraphConfig(Section):
-    odom_trans_sigma_m: float = Field(0.05, gt=0, description="odometry translation sigma per keyframe step (floor)")
-    odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="... plus this much per metre travelled")
-    odom_rot_sigma_deg: float = Field(0.05, gt=0, description="odometry rotation sigma per step (floor)")
-    odom_rot_sigma_deg_per_m: float = Field(0.02, ge=0, description="... plus this much per metre travelled")
+    odometry_covariance: Literal["registration", "model"] = Field(
+        "registration", description="noise of the keyframe edges of our odometry (odometry.kind). registration: each "
+        "scan's step covariance from its VGICP registration (residual variance times the inverse Hessian, as a "
+        "loop's), times odometry_covariance_inflation, compounded along the edge with the adjoint; kiss-icp gives "
+        "no Hessian and takes the fixed model (odom_*). model: the fixed model on every edge. External odometry "
+        "uses its own covariances either way (odometry.external.use_covariance)")
+    odometry_covariance_inflation: float = Field(
+        17.0, gt=0, description="registration: the step covariance is this times the one the residuals give (they "
+        "are correlated, and the map the scan is registered to has errors of its own); fitted so that the "
+        "odometry edges' NEES is 6 on towns 1 and 3 (slam.bench.nees)")
+    odom_trans_sigma_m: float = Field(0.05, gt=0, description="fixed model: odometry translation sigma per keyframe "
+                                      "edge (floor; set for KISS-ICP, not fitted). Every edge's with odometry_covariance "
+                                      "model, and the fallback where the odometry gives no covariance (kiss-icp, a "
+                                      "failed registration, a skipped scan, external poses without covariances)")
+    odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")
+    odom_rot_sigma_deg: float = Field(0.05, gt=0, description="fixed model: odometry rotation sigma per edge (floor)")
+    odom_rot_sigma_deg_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")
     robust_kernel: Literal["cauchy", "huber", "tukey", "geman-mcclure"] = "cauchy"
     kernel_width: float = Field(3.0, gt=0, description="robust kernel width in whitened (sigma) units")
     extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")

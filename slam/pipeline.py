@@ -15,7 +15,7 @@ from slam.local_maps.builders import get_local_map
 from slam.loop_closer import LoopCloser
 from slam.loops import LoopRecord
 from slam.odometry.deskew import sweep_times, to_mid_sweep, wants_deskew
-from slam.odometry.external import compound_covariance
+from slam.odometry.edges import EdgeCovariance, OdometryEdge
 from slam.odometry.worker import get_odometry_worker
 from slam.pose_graph import PoseGraph, odometry_information
 from slam.session import Session
@@ -80,8 +80,10 @@ class SlamPipeline:
         self._leading_skips = 0
         self._edges: list[tuple] = []  # odometry factors of this run, replayed when it is aligned to the session
         self._unaligned: list[LoopRecord] = []  # accepted loops into the session, before alignment
-        self._step_cov = np.zeros((6, 6))  # step covariances since the last keyframe, compounded
-        self._cov_complete = True
+        self.odometry_edges: list[OdometryEdge] = []  # what each keyframe edge got, for odometry_edges.csv
+        self._steps = EdgeCovariance()  # step covariances since the last keyframe, compounded
+        self._step_source = "model"  # where this edge's step covariances come from
+        self._said_fallback = False
         self._jumped = False
 
     @property
@@ -125,6 +127,10 @@ class SlamPipeline:
         with self.timer("odometry_wait"):
             odom, seconds = self.odometry.result()
         self.timer.add("odometry", seconds)
+        pg = self.config.pose_graph
+        registered = pg.odometry_covariance == "registration" and odom.covariance is not None
+        self._add_step(odom.T_world_scan, pg.odometry_covariance_inflation * odom.covariance if registered else None,
+                       "registration")
         labels = frame.labels if odom.kept is None or frame.labels is None else frame.labels[odom.kept]
         return self._add(index, stamp, odom.T_world_scan, odom.points, labels, odom.sigma, reduced=odom.kept is not None)
 
@@ -144,14 +150,9 @@ class SlamPipeline:
         the covariance, else `odometry.external.sigma_m`)."""
         ext = self.config.odometry.external
         T_odom = np.asarray(T_odom, dtype=float)
-        if covariance is not None and ext.use_covariance:
-            cov = np.asarray(covariance, dtype=float).reshape(6, 6)
-            step = geometry.inv(self.odom_poses[-1]) @ T_odom if self.odom_poses else np.eye(4)
-            self._step_cov = compound_covariance(self._step_cov, step, cov)
-            stated = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
-        else:
-            self._cov_complete = False
-            stated = ext.sigma_m
+        cov = None if covariance is None or not ext.use_covariance else np.asarray(covariance, float).reshape(6, 6)
+        self._add_step(T_odom, cov, "external")
+        stated = ext.sigma_m if cov is None else float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         sigma = stated if sigma is None or not np.isfinite(sigma) else float(sigma)
         self._jumped |= bool(jump)
         points, times = frame.points, self._sweep_times(frame)
@@ -160,6 +161,12 @@ class SlamPipeline:
         if motion is not None:
             points = self._deskew(points, times, motion)
         return self._add(index, stamp, T_odom, points, frame.labels, sigma)
+
+    def _add_step(self, T_odom: np.ndarray, covariance: np.ndarray | None, source: str) -> None:
+        """Compound the step from the previous scan to T_odom, with its (6,6) covariance or None (unknown)."""
+        step = geometry.inv(self.odom_poses[-1]) @ T_odom if self.odom_poses else np.eye(4)
+        self._steps.add(step, covariance)
+        self._step_source = source
 
     def _deskew(self, points: np.ndarray, times: np.ndarray | None, delta: np.ndarray) -> np.ndarray:
         """The sweep moved to mid-sweep with the motion `delta` over it, when it has per-point
@@ -214,7 +221,7 @@ class SlamPipeline:
         if not self.odom_poses:
             self._leading_skips += 1
             return False
-        self._cov_complete = False  # the skipped step's covariance is unknown: the edge takes the noise model
+        self._steps.add(np.eye(4), None)  # the skipped step's covariance is unknown: the edge takes the noise model
         prev = self.odom_poses[-1]
         delta = geometry.inv(self.odom_poses[-2]) @ prev if len(self.odom_poses) > 1 else np.eye(4)
         self.odom_poses.append(prev @ delta)
@@ -231,28 +238,34 @@ class SlamPipeline:
                 prev = self.keyframes[-1]
                 T_prev_kf = geometry.inv(prev.T_odom) @ T_odom
                 guess = self.graph.pose(prev.id) @ T_prev_kf
-                info = self._odometry_information(T_prev_kf)
+                info = self._odometry_information(T_prev_kf, prev.scan, index)
                 self.graph.add_keyframe(kf.id, guess)
                 self.graph.add_odometry(prev.id, kf.id, T_prev_kf, info)
                 self._edges.append((prev.id, kf.id, T_prev_kf, info))
             else:
                 self.graph.add_keyframe(kf.id, T_odom)
-        self._step_cov, self._cov_complete, self._jumped = np.zeros((6, 6)), True, False
+        self._steps.reset()
+        self._jumped = False
         self.keyframes.append(kf)
         return kf
 
-    def _odometry_information(self, T_rel: np.ndarray) -> np.ndarray:
+    def _odometry_information(self, T_rel: np.ndarray, from_scan: int, to_scan: int) -> np.ndarray:
         """The edge's information: the inverse of the compounded step covariances when every step had
-        one, else the stated noise model (sigma = floor + rate * distance, per axis); divided by
-        jump_sigma_scale^2 when the odometry jumped on the way."""
+        one, else the fixed noise model (sigma = floor + rate * distance, per axis); divided by
+        jump_sigma_scale^2 when the odometry jumped on the way. Kept in `odometry_edges`."""
         pg, ext = self.config.pose_graph, self.config.odometry.external
-        if self._cov_complete and np.trace(self._step_cov) > 0:
-            info = np.linalg.inv(self._step_cov + 1e-12 * np.eye(6))
-        else:
-            info = odometry_information(pg, T_rel)
+        info, source = self._steps.information(), self._step_source
+        if info is None:
+            if source == "registration" and pg.odometry_covariance == "registration" and not self._said_fallback:
+                self._said_fallback = True
+                logger.info("keyframe edge from scan %d: the %s odometry gave a step no covariance (kiss-icp has no "
+                            "Hessian; or a registration failed): such edges take the fixed pose_graph.odom_* model",
+                            from_scan, self.config.odometry.kind)
+            info, source = odometry_information(pg, T_rel), "model"
         if self._jumped:
             self.jumps += 1
             info = info / ext.jump_sigma_scale**2
+        self.odometry_edges.append(OdometryEdge(from_scan, to_scan, info, source, self._jumped))
         return info
 
     def pose(self, keyframe_id: int) -> np.ndarray:

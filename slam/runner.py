@@ -277,6 +277,7 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
         show.on_finish(pipeline)
         poses = run.flush()
         pipeline.graph.write_g2o(folder / "graph.g2o")
+        writer.write_odometry_edges(pipeline.odometry_edges)
         metrics = run_metrics(pipeline, dataset, poses, stamps, run.skipped, time.perf_counter() - start)
         metrics["skipped_timestamps"] = run.bad_stamps
         if getattr(dataset, "ends_early_s", None) is not None:

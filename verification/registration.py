@@ -22,7 +22,8 @@ REGISTRATION_TYPES = ("ICP", "PLANE_ICP", "GICP")
 # Residual components one correspondence carries into the estimate: point-to-point a 3-vector,
 # point-to-plane the distance along the normal; GICP's too, as small_gicp normalises each point's
 # covariance to eigenvalues (1e-3, 1, 1): the normal distance weighs 1000 times either in-plane one.
-RESIDUAL_DIMS = {"ICP": 3, "PLANE_ICP": 1, "GICP": 1}
+# VGICP's likewise (its voxels average those normalised covariances; the odometry's registration).
+RESIDUAL_DIMS = {"ICP": 3, "PLANE_ICP": 1, "GICP": 1, "VGICP": 1}
 
 
 @dataclass

@@ -30,6 +30,10 @@ runs made with the metric covariance (config keys covariance_inflation, covarian
 Worlds not in --fit are the check worlds: fit on some, check on the others.
 
 --quick: the first two worlds, their first 1000 scans (most of their revisits).
+
+A second table scores the odometry edges between consecutive keyframes the same way
+(`slam.bench.odometry_nees`: NEES with the graph's information and with the fixed model), and
+fits `pose_graph.odometry_covariance_inflation` on the --fit worlds.
 """
 from __future__ import annotations
 
@@ -223,6 +227,34 @@ def print_table(rows: list[dict]) -> None:
           f"blocks: mean 3 each")
 
 
+def odometry_report(jobs: list[tuple[str, Path, Path]], fit: set[str]) -> dict:
+    """The odometry-edge table (slam.bench.odometry_nees) of (name, results, world) jobs, printed,
+    and the inflation fitted on the `fit` worlds' edges."""
+    from slam.bench.odometry_nees import edge_errors, fit_odometry_inflation, print_edge_table, summarize_edges
+    from slam.datasets import get_dataset
+
+    rows, chosen = [], {"fit": [], "check": []}
+    k_runs = set()
+    for name, results, world in jobs:
+        dataset = get_dataset("kitti", world, sequence="00")
+        pg = run_config(results).get("pose_graph", {})
+        edges = edge_errors(results, dataset.gt_poses, dataset.from_gt_frame, pg)
+        label = "fit" if name in fit else "check"
+        chosen[label] += edges
+        k_runs.add(pg.get("odometry_covariance_inflation"))
+        rows.append({"world": name, "set": label, **summarize_edges(edges)})
+    rows += [{"world": f"all {label}", "set": label, **summarize_edges(e)} for label, e in chosen.items() if e]
+    print()
+    print_edge_table(rows)
+    out = {"rows": rows}
+    if chosen["fit"] and len(k_runs) == 1 and None not in k_runs:
+        k = fit_odometry_inflation(chosen["fit"], k_runs.pop())
+        if k is not None:
+            print(f"fit on {', '.join(sorted(fit))}: pose_graph.odometry_covariance_inflation {k:.4g}")
+            out["odometry_covariance_inflation"] = k
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--worlds", default=DEFAULT_WORLDS, help="comma-separated kind:seed or world folders")
@@ -270,7 +302,8 @@ def main(argv=None) -> None:
     print_table(rows)
     report = {"rows": rows}
     fitting = [(per_job[n][0], per_job[n][1]) for n in per_job if n in fit]
-    if fitting and all("covariance_inflation" in run_config(r).get("verification", {}) for r, _ in fitting):
+    if (any(loops for _, loops in fitting)
+            and all("covariance_inflation" in run_config(r).get("verification", {}) for r, _ in fitting)):
         from slam.config import load_config
 
         ver = load_config(args.config).verification  # the floor the fitted k is for: this config's
@@ -286,6 +319,7 @@ def main(argv=None) -> None:
         report["fit"] = {"worlds": sorted(fit), "loops": len(errors), "covariance_inflation": k,
                          "without_floor": k_bare, "floor_m": ver.covariance_floor_m,
                          "floor_deg": ver.covariance_floor_deg}
+    report["odometry"] = odometry_report(jobs, fit)
     if args.output:
         args.output.write_text(json.dumps(report, indent=2, default=float))
 

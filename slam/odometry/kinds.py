@@ -18,12 +18,17 @@ class OdometryResult:
     points: (N,3) the scan in its sensor frame at mid-sweep, deskewed when timestamps were given,
         same order and length as the input (so labels stay aligned), or the rows `kept` of it.
     sigma: KISS-ICP's adaptive correspondence threshold (m), a proxy of registration uncertainty.
+    covariance: (6,6) covariance of the step from the previous scan, GTSAM order (rotation rad
+        first, then translation m), right perturbation (the scan's body frame): the registration's
+        s^2 H^-1 (`verification.verifier.registration_covariance`), not yet inflated. None where the
+        odometry gives none (KISS-ICP has no Hessian; the first scan; a failed registration).
     """
 
     T_world_scan: np.ndarray
     points: np.ndarray
     sigma: float
     kept: np.ndarray | None = None  # when `points` is a subset of the scan: their indices in it (for labels)
+    covariance: np.ndarray | None = None
 
 
 def _last_motion(scans: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -137,6 +142,7 @@ class VgicpOdometry:
             points = to_mid_sweep(points, timestamps, self.last_delta)
         source = self._source(points)
         guess = self.last_pose @ self.last_delta
+        covariance = None
         if self._map.size() == 0 or source.size() == 0:  # the first scan, or nothing in range
             new_pose = guess
         else:
@@ -147,11 +153,12 @@ class VgicpOdometry:
                                       num_threads=self._threads, max_iterations=self._iterations)
             new_pose = geometry.orthonormalize(np.asarray(result.T_target_source))
             self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
+            covariance = step_covariance(result, new_pose)
         if source.size():
             self._map.insert(source, new_pose)
         self.last_delta = geometry.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose
-        return OdometryResult(new_pose.copy(), points, float(self._threshold.get_threshold()))
+        return OdometryResult(new_pose.copy(), points, float(self._threshold.get_threshold()), covariance=covariance)
 
     def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
         """As `KissOdometry.prime`."""
@@ -162,6 +169,19 @@ class VgicpOdometry:
                 self._map.insert(source, T)
         if scans:
             self.last_pose, self.last_delta = _last_motion(scans)
+
+
+def step_covariance(result, T: np.ndarray) -> np.ndarray | None:
+    """(6,6) covariance of a frame-to-map registration's pose T (small_gicp result: H, error,
+    num_inliers), in the scan's body frame, taken as that of the step from the previous scan (the
+    map holds the previous scans where they were registered); None where H is not positive definite."""
+    from verification.registration import RESIDUAL_DIMS, RegistrationOutput
+    from verification.verifier import registration_covariance
+
+    out = RegistrationOutput(T=T, converged=bool(result.converged), H=np.asarray(result.H),
+                             num_inliers=int(result.num_inliers), error=float(result.error),
+                             residual_dim=RESIDUAL_DIMS["VGICP"])
+    return registration_covariance(out)
 
 
 ODOMETRY_KINDS: Registry[KissOdometry | VgicpOdometry] = Registry("odometry kind", {

@@ -49,7 +49,7 @@ def _register(model, points: np.ndarray, timestamps: np.ndarray | None,
     from slam.local_maps.builders import scan_subset
 
     kept = scan_subset(out.points, *reduction)
-    return OdometryResult(out.T_world_scan, out.points[kept], out.sigma, kept)
+    return OdometryResult(out.T_world_scan, out.points[kept], out.sigma, kept, out.covariance)
 
 
 class InlineOdometry:
@@ -82,8 +82,8 @@ class InlineOdometry:
 
 def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> None:
     """The worker's loop: ("shared", slot message: see `scan_transport`, subset wanted) ->
-    ("deskewed", T, sigma, kept, seconds), the points left in the slot; ("scan", points, times), pickled ->
-    ("ok", T, points, sigma, kept, seconds); ("prime", scans) -> nothing; None -> exit. An
+    ("deskewed", T, sigma, kept, seconds, covariance), the points left in the slot; ("scan", points, times),
+    pickled -> ("ok", T, points, sigma, kept, seconds, covariance); ("prime", scans) -> nothing; None -> exit. An
     exception is sent back as ("error", text)."""
     slots = AttachedSlots()
     try:
@@ -104,7 +104,7 @@ def _serve(conn, data: dict, odometry: dict, reduction: list | None = None) -> N
 
 def _answer(model, msg: tuple, slots: AttachedSlots, reduction: tuple[float, float] | None) -> tuple:
     """Register one scan message. A scan in a shared slot gets its deskewed sweep written back
-    in place, and the answer ("deskewed", T, sigma, kept, seconds) carries no points: the
+    in place, and the answer ("deskewed", T, sigma, kept, seconds, covariance) carries no points: the
     back-end reads them from the slot. It takes the local map's subset itself (kept None),
     unless the message asks the worker to (the back-end is behind: see
     `BackgroundOdometry.submit`). Views of the slot live only in this call: the slot may be
@@ -121,12 +121,12 @@ def _answer(model, msg: tuple, slots: AttachedSlots, reduction: tuple[float, flo
                 from slam.local_maps.builders import scan_subset
 
                 kept = scan_subset(points, *reduction)
-            return "deskewed", out.T_world_scan, out.sigma, kept, time.perf_counter() - start
-        return "ok", out.T_world_scan, out.points, out.sigma, None, time.perf_counter() - start
+            return "deskewed", out.T_world_scan, out.sigma, kept, time.perf_counter() - start, out.covariance
+        return "ok", out.T_world_scan, out.points, out.sigma, None, time.perf_counter() - start, out.covariance
     _, points, times = msg
     start = time.perf_counter()
     out = _register(model, points, times, reduction)
-    return "ok", out.T_world_scan, out.points, out.sigma, out.kept, time.perf_counter() - start
+    return "ok", out.T_world_scan, out.points, out.sigma, out.kept, time.perf_counter() - start, out.covariance
 
 
 class BackgroundOdometry:
@@ -203,13 +203,13 @@ class BackgroundOdometry:
             raise SlamError(f"the odometry worker failed:\n{msg[1]}")
         self.in_flight -= 1
         if msg[0] == "deskewed":  # the sweep is back in its slot, deskewed
-            _, T, sigma, kept, seconds = msg
+            _, T, sigma, kept, seconds, covariance = msg
             sweep = self._slots.oldest()[0]
             points = sweep.copy() if kept is None else sweep[kept]
         else:
-            _, T, points, sigma, kept, seconds = msg
+            _, T, points, sigma, kept, seconds, covariance = msg
         self._slots.release_oldest()
-        return OdometryResult(T, points, sigma, kept), seconds
+        return OdometryResult(T, points, sigma, kept, covariance), seconds
 
     def prime(self, scans: list[tuple[np.ndarray, np.ndarray]]) -> None:
         self._outbox.put(("prime", scans))

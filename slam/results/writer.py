@@ -131,6 +131,13 @@ class ResultsWriter:
         tmp.write_text(json.dumps(data, indent=2, default=_json_default))
         os.replace(tmp, self.folder / name)
 
+    @_guarded
+    def write_odometry_edges(self, edges) -> None:
+        """odometry_edges.csv: the noise each keyframe edge got (slam.odometry.edges.write_edges)."""
+        from slam.odometry.edges import write_edges
+
+        write_edges(self.folder / "odometry_edges.csv", edges)
+
     def close(self) -> None:
         self._odom.close()
         self._sigma.close()
