@@ -8,6 +8,7 @@ from loopclosure.descriptors.base import get_descriptor
 from loopclosure.index import DescriptorIndex
 from loopclosure.types import LoopCandidate
 from slam.config import LoopClosureConfig, VerificationConfig
+from slam import geometry
 from slam.geometry import pose_error
 from slam.keyframes import Keyframe
 from slam.loops import LoopRecord, RetrievalRecord
@@ -75,12 +76,12 @@ class LoopCloser:
         self._record_query(kf, candidates)
         self.index.add(kf.id, kf.stamp, description)
         self.keyframes.append(kf)
-        if self._spaced_out(kf):
-            return []
         records = []
         for cand in candidates:
             if cand.distance > self.max_distance or len(records) >= self.config.max_verifications:
                 break
+            if self._spaced_out(kf, self.keyframes[cand.match], graph_pose):
+                continue
             if (self.config.max_accepted is not None
                     and sum(r.result.accepted for r in records) >= self.config.max_accepted):
                 break
@@ -93,13 +94,25 @@ class LoopCloser:
                 self.last_loop = rec
         return records
 
-    def _spaced_out(self, kf: Keyframe) -> bool:
+    def _spaced_out(self, kf: Keyframe, match: Keyframe | None = None, graph_pose=None) -> bool:
         """Whether `kf` is nearer than `min_loop_spacing_m` of travel after the query of the latest
-        accepted loop that is still in the graph (its handle is set): no verification then."""
+        accepted loop that is still in the graph (its handle is set): no verification then. With a
+        candidate `match` and graph_pose(id) -> (4,4): not when the candidate sees its place from
+        another side than that loop did (relative heading, query in match, off by at least
+        min_loop_spacing_turn_deg), as through a junction the earlier drive crossed."""
         loop, spacing = self.last_loop, self.config.min_loop_spacing_m
         if spacing <= 0 or loop is None or loop.handle is None or not loop.result.accepted:
             return False
-        return kf.travelled - self.keyframes[loop.query].travelled < spacing
+        if kf.travelled - self.keyframes[loop.query].travelled >= spacing:
+            return False
+        if match is None or graph_pose is None:
+            return True
+
+        def heading(q: int, m: int) -> float:
+            return geometry.yaw_of(geometry.inv(graph_pose(m)) @ graph_pose(q))
+
+        turn = np.degrees(abs(np.angle(np.exp(1j * (heading(kf.id, match.id) - heading(loop.query, loop.match))))))
+        return turn < self.config.min_loop_spacing_turn_deg
 
     def _chained(self, kf: Keyframe, match: Keyframe, graph_pose) -> np.ndarray | None:
         """T_match_query carried over from the latest accepted loop (`chain_guess`) when it is

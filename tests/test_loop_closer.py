@@ -124,3 +124,21 @@ def test_loops_are_spaced_by_travel_after_one_in_the_graph(closer):
     assert not lc._spaced_out(kf[63])  # 6 m
     lc.last_loop.result.accepted = False  # overturned: the next keyframe looks for a loop again
     assert not lc._spaced_out(kf[61])
+
+
+def test_a_candidate_seen_from_another_side_is_verified_within_the_spacing(closer):
+    """Through a junction the earlier drive crossed, the query sees its match from another side than the
+    latest loop did: spacing does not hold that candidate back, but a candidate along the loop's heading."""
+    lc, pose = closer
+    lc.last_loop.handle = 0
+    lc.config = lc.config.model_copy(update={"min_loop_spacing_m": 5.0, "min_loop_spacing_turn_deg": 30.0})
+    kf = lc.keyframes
+    poses = {k: pose(k) for k in range(70)}
+    poses[60] = poses[5] @ lc.last_loop.result.T_match_query  # the loop: q 60 nearly along match 5
+    poses[61] = poses[60] @ make(np.eye(3), [2.0, 0.0, 0.0])
+    assert lc._spaced_out(kf[61], kf[6], poses.__getitem__)  # relative heading as the loop's (~0.05 rad apart)
+    poses[8] = poses[61] @ make(rot_z(np.radians(80.0)), [0.5, 1.0, 0.0])  # the earlier drive turned here
+    assert not lc._spaced_out(kf[61], kf[8], poses.__getitem__)
+    lc.config = lc.config.model_copy(update={"min_loop_spacing_turn_deg": 90.0})
+    assert lc._spaced_out(kf[61], kf[8], poses.__getitem__)
+    assert lc._spaced_out(kf[61])  # no candidate: spaced out as before
