@@ -282,7 +282,12 @@ class PoseGraphConfig(Section):
     odom_rot_sigma_deg_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")
     robust_kernel: Literal["cauchy", "huber", "tukey", "geman-mcclure"] = "cauchy"
     kernel_width: float = Field(3.0, gt=0, description="robust kernel width in whitened (sigma) units")
-    extra_iterations: int = Field(10, ge=0, description="iSAM2 iterations after a loop closure")
+    extra_iterations: int = Field(10, ge=0, description="iSAM2 relinearizations, at most, after a loop that turned "
+                                  "the graph (PoseGraph.RELINEARIZE_NOW_RAD) and before the poses are read out")
+    loop_every_keyframes: int = Field(20, ge=1, description="loops wait and enter iSAM2 together once per this many "
+                                      "keyframes (their update, the expensive one, then comes that rarely; the gate and "
+                                      "the group check see them at once, the graph's estimate when they enter); 1: each "
+                                      "loop at once")
 
 
 class ConsistencyConfig(Section):
@@ -298,6 +303,10 @@ class ConsistencyConfig(Section):
                                   "cluster far from the graph stays out)")
     group_every_keyframes: int = Field(10, ge=1, description="run the group check at most this often (it is "
                                        "batch), and at the end of the run")
+    group_window_keyframes: int | None = Field(25, ge=1, description="during a run the group check takes the loops "
+                                               "offered since the last one and the loops among the keyframes within "
+                                               "this many odometry edges of theirs, on that part of the graph; at the "
+                                               "end of the run every loop (None: every loop each time)")
     inject_outliers: float = Field(0.0, ge=0, lt=1, description="testing: this fraction of the loops offered to "
                                    "the graph are random wrong ones (marked injected in loops.csv)")
     inject_kind: Literal["random", "slide"] = Field("random", description="random: to any older keyframe, "

@@ -8,7 +8,11 @@ Two checks (config section `consistency`):
 2. Group check: graduated non-convexity (GTSAM's GncLMOptimizer, truncated least squares) over
    the verified loops at once, odometry as known inliers; a loop it calls an outlier leaves the
    graph, a loop the gate held back that it calls an inlier enters. Loops the gate found far off
-   (chi-square over `readmit_factor` times the bound) never enter, and are left out of it.
+   (chi-square over `readmit_factor` times the bound) never enter, and are left out of it. During
+   a run it is local: the loops offered since the last check and the loops among the keyframes
+   within `group_window_keyframes` odometry edges of theirs, on that part of the graph
+   (`PoseGraph.gnc_weights` with keys), so its cost does not grow with the map; at the end of a
+   run (`everything`) over every loop.
 
 The loop's covariance is the verifier's (`VerificationResult.information`, its inverse): the
 gate, the group check and the pose graph's loop factor weigh a loop with the same matrix.
@@ -48,6 +52,7 @@ class LoopConsistency:
         self._real = self.injected = 0
         self._keyframes_since_group = 0
         self._new_since_group = 0
+        self._checked = 0  # offered[:_checked] were there at the last group check
 
     @staticmethod
     def information(rec: LoopRecord) -> np.ndarray:
@@ -113,21 +118,30 @@ class LoopConsistency:
         find it far off (chi-square at most readmit_factor times the bound)."""
         return rec.handle is not None or (rec.chi2 or 0.0) <= self.config.readmit_factor * self.threshold
 
-    def group_check(self, graph: PoseGraph) -> None:
-        """GNC over every offered loop that may be in the graph (`_may_enter`); loops it calls
-        inliers go in, outliers come out. A loop the gate found far off stays out whatever GNC
+    def group_check(self, graph: PoseGraph, everything: bool = False) -> None:
+        """GNC over the offered loops that may be in the graph (`_may_enter`): those offered since
+        the last check and those near them (`group_window_keyframes`), or every one if `everything`,
+        if the window is None, or if the part of the graph near them is half of it or more; loops it
+        calls inliers go in, outliers come out. A loop the gate found far off stays out whatever GNC
         says, so it is not in GNC's problem either: weighed as it is (not softened), a cluster of
         such loops, e.g. aliased one block over, could outweigh the odometry there and drag GNC's
         solution to itself, making outliers of the right loops."""
+        fresh, self._checked = self.offered[self._checked:], len(self.offered)
         self._keyframes_since_group = self._new_since_group = 0
-        if self.config.group_check == "none" or not self.offered:
+        if self.config.group_check == "none" or not self.offered or not (fresh or everything):
             return
         self.settle(graph)
-        candidates = [r for r in self.offered if self._may_enter(r)]
+        keys, window = None, self.config.group_window_keyframes
+        if not everything and window is not None:
+            near = graph.around({k for r in fresh for k in (r.match, r.query)}, window)
+            keys = near if len(near) < len(graph) / 2 else None
+        candidates = [r for r in self.offered if self._may_enter(r)
+                      and (keys is None or (r.match in keys and r.query in keys))]
         if not candidates:
             return
         loops = [(r.match, r.query, r.result.T_match_query, self.information(r)) for r in candidates]
-        weights = graph.gnc_weights(loops, self.config.probability)
+        weights = (graph.gnc_weights(loops, self.config.probability) if keys is None
+                   else graph.gnc_weights(loops, self.config.probability, keys=keys))
         for rec, w in zip(candidates, weights):
             inlier = w >= 0.5
             if inlier and rec.handle is None:

@@ -105,7 +105,7 @@ class SlamPipeline:
     def _new_graph(self, anchor_first: bool) -> PoseGraph:
         pg = self.config.pose_graph
         return PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
-                         anchor_first=anchor_first)
+                         anchor_first=anchor_first, loop_every=pg.loop_every_keyframes)
 
     def _sweep_times(self, frame: Frame) -> np.ndarray | None:
         return sweep_times(frame, self.azimuth_times)
@@ -204,7 +204,7 @@ class SlamPipeline:
             records.extend(self._finish_keyframe(*self._pending.pop(0)))
         if self.loop_closer is not None:
             with self.timer("consistency"):
-                self.consistency.group_check(self.graph)
+                self.consistency.group_check(self.graph, everything=True)
             self.graph.optimize()
             self.consistency.settle(self.graph)
         return records

@@ -33,6 +33,15 @@ _GTSAM_ERRORS = (RuntimeError, ValueError, IndexError)
 # clipped per eigenvalue: GTSAM cannot solve a long chain whose rotation is no stiffer than its
 # translation (information near isotropic), so the edge's shape is kept.
 ODOMETRY_FLOOR = 1e-2
+# iSAM2 relinearizes (the variables whose delta passed the threshold) on every this many updates:
+# a loop's linear solution comes at once and relinearization catches up over the next updates,
+# instead of iterations in the same update that relinearize every keyframe the loop moved a little
+# (most of an update's time on a long map). Unless a loop turned some keyframe more than
+# RELINEARIZE_NOW_RAD from where the graph was linearized (a drift corrected: rotation is what makes
+# the linear solution wrong; a shift is near linear): then it relinearizes at once, up to
+# extra_iterations times.
+RELINEARIZE_SKIP = 10
+RELINEARIZE_NOW_RAD = 0.01
 
 _KERNELS = {
     "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
@@ -64,15 +73,22 @@ class PoseGraph:
     been called (removing it again is a no-op); the caller should mark it rejected."""
 
     def __init__(self, robust_kernel: str, kernel_width: float, relinearize_threshold: float = 0.01,
-                 prior_sigma: float = 1e-6, *, extra_iterations: int, anchor_first: bool = True):
+                 prior_sigma: float = 1e-6, *, extra_iterations: int, anchor_first: bool = True,
+                 relinearize_skip: int = RELINEARIZE_SKIP, loop_every: int = 1):
         """robust_kernel, kernel_width, extra_iterations: PoseGraphConfig's (no defaults here: the
         config holds them). anchor_first: the first keyframe added gets a prior fixing it (False
-        when the caller anchors the graph itself with `add_fixed`)."""
+        when the caller anchors the graph itself with `add_fixed`). relinearize_skip: iSAM2
+        relinearizes on every this many updates (see RELINEARIZE_SKIP). loop_every: loop factors
+        added (`add_loop`) wait and enter iSAM2 together on the first update after every this many
+        keyframes (`optimize`), so the expensive update a loop brings (re-eliminating the Bayes tree
+        from the loop's keyframes up, relinearizing what it moved) comes once per that many
+        keyframes rather than with each loop; `converge` (and `poses`, `write_g2o`) puts them in at
+        once. Until then the gate's marginals and `pose` are the graph's without them."""
         if robust_kernel not in _KERNELS:
             raise ValueError(f"unknown robust kernel {robust_kernel!r}; one of {sorted(_KERNELS)}")
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = relinearize_skip
         self._params = params  # for a rebuild
         self._isam = gtsam.ISAM2(params)
         self._kernel = _KERNELS[robust_kernel].Create(kernel_width)
@@ -82,12 +98,16 @@ class PoseGraph:
         self._new_values = gtsam.Values()
         self._all_factors = gtsam.NonlinearFactorGraph()  # priors and odometry, for g2o export, GNC and rebuilds
         self._odometry: dict[int, tuple] = {}  # position in _all_factors -> (i, j, Pose3, information)
+        self._edges_at: dict[int, list[int]] = {}  # keyframe -> positions in _odometry of its edges
         self._guesses = gtsam.Values()  # every variable's initial estimate, for a rebuild
         self._loops: dict[int, gtsam.BetweenFactorPose3] = {}  # handle -> the loop's Gaussian factor
         self._robust: dict[int, gtsam.BetweenFactorPose3] = {}  # handle -> the loop's factor in iSAM2
         self._loop_scale: dict[int, float] = {}  # handle -> information's largest eigenvalue, every loop
         self._loop_index: dict[int, int] = {}  # handle -> iSAM2 factor index
         self._pending_loops: list[tuple[int, int]] = []  # (handle, position in _new_factors)
+        self._held: list[int] = []  # handles of loops added but not yet given to iSAM2 (loop_every)
+        self._loop_every = max(1, int(loop_every))
+        self._loops_at = 0  # len(self) when held loops last went into iSAM2
         self._remove: list[int] = []  # iSAM2 factor indices to remove on the next update
         self._next_handle = 0
         # No cached Values of every pose: retracting them all after each update cost most of the
@@ -135,6 +155,8 @@ class PoseGraph:
             information = _floored(information, self._floor)
         noise = gtsam.noiseModel.Gaussian.Information(information)
         self._odometry[self._all_factors.size()] = (i, j, measured, information)
+        for key in (i, j):
+            self._edges_at.setdefault(key, []).append(self._all_factors.size())
         self._add(gtsam.BetweenFactorPose3(i, j, measured, noise))
 
     def add_loop(self, match: int, query: int, T_match_query: np.ndarray, information: np.ndarray) -> int:
@@ -147,12 +169,10 @@ class PoseGraph:
         noise = gtsam.noiseModel.Robust.Create(self._kernel, gaussian)
         handle, self._next_handle = self._next_handle, self._next_handle + 1
         self._loop_scale[handle] = np.linalg.eigvalsh(information)[-1]
-        self._pending_loops.append((handle, self._new_factors.size()))
         self._robust[handle] = gtsam.BetweenFactorPose3(match, query, measured, noise)
-        self._new_factors.add(self._robust[handle])
+        self._held.append(handle)
         # g2o cannot store robust models: export the Gaussian part.
         self._loops[handle] = gtsam.BetweenFactorPose3(match, query, measured, gaussian)
-        self._loops_since_update += 1
         self.num_loops += 1
         return handle
 
@@ -172,6 +192,11 @@ class PoseGraph:
             return
         if handle not in self._loops:
             raise KeyError(f"no loop with handle {handle} in the graph")
+        if handle in self._held:  # never given to iSAM2
+            self._held.remove(handle)
+            del self._loops[handle], self._robust[handle]
+            self.num_loops -= 1
+            return
         if handle not in self._loop_index:
             self.optimize()  # the factor must be in iSAM2 to have an index
             if handle in self.dropped_loops:
@@ -220,15 +245,36 @@ class PoseGraph:
         e = gtsam.Pose3.Logmap(predicted.between(measured))
         return float(e @ np.linalg.solve(S, e))
 
-    def gnc_weights(self, loops: list[tuple[int, int, np.ndarray, np.ndarray]], probability: float) -> np.ndarray:
+    def _neighbours(self, key: int):
+        """(keyframe, position in _odometry) of each odometry edge of `key`."""
+        for position in self._edges_at.get(key, ()):
+            i, j = self._odometry[position][:2]
+            yield (j if i == key else i), position
+
+    def around(self, keys, hops: int) -> set[int]:
+        """The keyframes at most `hops` odometry edges from any of `keys` (them included)."""
+        seen, frontier = set(keys), set(keys)
+        for _ in range(hops):
+            frontier = {n for k in frontier for n, _ in self._neighbours(k) if n not in seen}
+            seen |= frontier
+        return seen
+
+    def gnc_weights(self, loops: list[tuple[int, int, np.ndarray, np.ndarray]], probability: float,
+                    keys: set[int] | None = None) -> np.ndarray:
         """Graduated non-convexity (GTSAM's GncLMOptimizer, truncated least squares) over the
         priors and odometry (known inliers) plus `loops` (match, query, T_match_query, information):
         the weight of each loop, 1 for inliers and 0 for outliers. A loop is an inlier if its
-        residual fits the chi-square bound at `probability`. Batch, so its cost grows with the graph.
-        GraphError if GTSAM fails on it."""
+        residual fits the chi-square bound at `probability`. Batch over the whole graph, so its cost
+        grows with it; with `keys`, over that part of the graph only (`_local_factors`: every loop's
+        keyframes must be among them), so its cost grows with the part. GraphError if GTSAM fails on it."""
         self.optimize()
         graph = gtsam.NonlinearFactorGraph()
-        graph.push_back(self._all_factors)
+        if keys is None:
+            graph.push_back(self._all_factors)
+            values = None
+        else:
+            factors, values = self._local_factors(set(keys))
+            graph.push_back(factors)
         known = list(range(graph.size()))
         for match, query, T, info in loops:
             name = f"loop {query}->{match}"
@@ -238,7 +284,7 @@ class PoseGraph:
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known)
         try:
-            optimizer = gtsam.GncLMOptimizer(graph, self._estimate(), params)
+            optimizer = gtsam.GncLMOptimizer(graph, self._estimate() if values is None else values, params)
             optimizer.setInlierCostThresholdsAtProbability(probability)
             optimizer.optimize()
             return np.asarray(optimizer.getWeights())[len(known):]
@@ -246,12 +292,48 @@ class PoseGraph:
             raise GraphError(f"the group check of {len(loops)} loops failed in GTSAM ({_message(error)}); "
                              "set consistency.group_check to none to run without it") from None
 
+    def _local_factors(self, keys: set[int]) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """The part of the graph on `keys`, for the group check, and its current estimate: the
+        odometry among them; a prior holding the first stretch (keys joined by that odometry) where
+        it is; and for each other stretch a between-factor from the first one at the current
+        relative pose, with the graph's covariance of it (the joint marginal, as the gate's), which
+        stands for the rest of the graph."""
+        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for k in keys:
+            values.insert(k, self._pose3(k))
+        edges = {p for k in keys for n, p in self._neighbours(k) if n in keys}
+        for position in sorted(edges):
+            i, j, measured, information = self._odometry[position]
+            factors.add(gtsam.BetweenFactorPose3(i, j, measured, gtsam.noiseModel.Gaussian.Information(information)))
+        stretches, left = [], set(keys)
+        while left:
+            stretch, frontier = set(), {min(left)}
+            while frontier:
+                stretch |= frontier
+                frontier = {n for k in frontier for n, _ in self._neighbours(k) if n in left and n not in stretch}
+            left -= stretch
+            stretches.append(sorted(stretch))
+        anchor = stretches[0][len(stretches[0]) // 2]
+        factors.add(gtsam.PriorFactorPose3(anchor, values.atPose3(anchor),
+                                           gtsam.noiseModel.Isotropic.Sigma(6, self._prior_sigma)))
+        for stretch in stretches[1:]:
+            other = stretch[len(stretch) // 2]
+            C = self._relative_covariance(anchor, other, f"group check {anchor}->{other}")
+            if C is None:
+                raise GraphError(f"the group check could not tie keyframe {other} to {anchor}: GTSAM failed on "
+                                 "the joint marginal")
+            C = (C + C.T) / 2 + 1e-12 * np.eye(6)
+            factors.add(gtsam.BetweenFactorPose3(anchor, other, values.atPose3(anchor).between(values.atPose3(other)),
+                                                 gtsam.noiseModel.Gaussian.Covariance(C)))
+        return factors, values
+
     def _add(self, factor) -> None:
         self._new_factors.add(factor)
         self._all_factors.add(factor)
 
     def optimize(self) -> list[int]:
-        """One iSAM2 update with the new factors (more iterations after a loop closure).
+        """One iSAM2 update with the new factors (relinearizing on every RELINEARIZE_SKIP-th; `converge`
+        for more).
 
         Where GTSAM fails (e.g. an indeterminate system), the graph is solved afresh (a new iSAM2)
         from its last estimate: if some odometry edges are weak (under ODOMETRY_FLOOR) first with
@@ -261,6 +343,7 @@ class PoseGraph:
         Returns the handles of the loops this call left out; every call's are in `dropped_loops`
         (handle -> reason), which the caller reads to mark them rejected (`remove_loop` on one is
         a no-op)."""
+        self._release(force=False)
         if self._new_factors.size() == 0 and self._new_values.size() == 0 and not self._remove:
             return []
         new_loops = [handle for handle, _ in self._pending_loops]
@@ -269,6 +352,17 @@ class PoseGraph:
         except _GTSAM_ERRORS as error:
             return self._recover(error, new_loops)
         return []
+
+    def _release(self, force: bool) -> None:
+        """The held loops into the next update: if `force` or `loop_every` keyframes have come since
+        they last went in."""
+        if not self._held or not (force or len(self) - self._loops_at >= self._loop_every):
+            return
+        for handle in self._held:
+            self._pending_loops.append((handle, self._new_factors.size()))
+            self._new_factors.add(self._robust[handle])
+        self._loops_since_update += len(self._held)
+        self._held, self._loops_at = [], len(self)
 
     def _update(self) -> None:
         result = self._isam.update(self._new_factors, self._new_values, self._remove)
@@ -280,10 +374,31 @@ class PoseGraph:
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._pending_loops, self._remove = [], []
-        if self._loops_since_update:
-            for _ in range(self._extra_iterations):
-                self._isam.update()
-            self._loops_since_update = 0
+        if self._loops_since_update and self._turned() > RELINEARIZE_NOW_RAD:
+            self._relinearize()
+        self._loops_since_update = 0
+
+    def _turned(self) -> float:
+        """The largest rotation (rad) of a variable's delta from its linearization point."""
+        delta = self._isam.getDelta().vector().reshape(-1, 6)  # every variable is a Pose3, rotation first
+        return float(np.abs(delta[:, :3]).max(initial=0.0))
+
+    def _relinearize(self) -> None:
+        """Up to extra_iterations iSAM2 updates relinearizing every variable past the threshold, until none is."""
+        for _ in range(self._extra_iterations):
+            if self._isam.update(force_relinearize=True).getVariablesRelinearized() == 0:
+                break
+
+    def converge(self) -> None:
+        """Relinearize now (`_relinearize`): the estimate `poses` and `write_g2o` give. Between
+        relinearizations (every RELINEARIZE_SKIP updates) the estimate is the linear solution around
+        the last linearization point. Held loops (loop_every) go in first."""
+        self._release(force=True)
+        self.optimize()
+        try:
+            self._relinearize()
+        except _GTSAM_ERRORS as error:  # keep the last estimate; the next optimize recovers if need be
+            logger.warning("iSAM2 could not relinearize the pose graph (%s)", _message(error))
 
     def _recover(self, error: Exception, new_loops: list[int]) -> list[int]:
         """After a failed update: solve afresh, strengthening weak odometry and leaving out new
@@ -292,6 +407,7 @@ class PoseGraph:
         logger.warning("iSAM2 failed (%s); solving the pose graph afresh from its last estimate", why)
         values = self._last_estimate()
         new_loops = [h for h in new_loops if h in self._loops]
+        self._held = []  # the solve afresh takes every loop, held ones included
         floor = max(self._odometry_floor(), self._floor or 0.0)
         weak = sum(np.linalg.eigvalsh(e[3])[-1] < floor for e in self._odometry.values())
         strengths = [True, False] if weak else [False]  # strengthened first where it is weak
@@ -371,7 +487,7 @@ class PoseGraph:
         isam = gtsam.ISAM2(self._params)
         indices = isam.update(factors, values).getNewFactorsIndices()
         for _ in range(self._extra_iterations):
-            isam.update()
+            isam.update(force_relinearize=True)
         if not np.isfinite(gtsam.utilities.extractPose3(isam.calculateEstimate())).all():
             raise ValueError("non-finite estimate")
         return isam, list(indices)
@@ -410,14 +526,14 @@ class PoseGraph:
         return self._pose3(key).matrix()
 
     def poses(self) -> dict[int, np.ndarray]:
-        """All current estimates, key -> (4,4)."""
-        self.optimize()
+        """All current estimates, converged (`converge`), key -> (4,4)."""
+        self.converge()
         estimate = self._estimate()
         return {k: estimate.atPose3(k).matrix() for k in estimate.keys()}
 
     def write_g2o(self, path: Path) -> None:
-        """Write factors and current estimates in g2o format (VERTEX_SE3:QUAT / EDGE_SE3:QUAT)."""
-        self.optimize()
+        """Write factors and current estimates, converged (`converge`), in g2o format (VERTEX_SE3:QUAT / EDGE_SE3:QUAT)."""
+        self.converge()
         tmp = Path(str(path) + ".tmp")
         factors = gtsam.NonlinearFactorGraph()
         factors.push_back(self._all_factors)

@@ -97,8 +97,8 @@ def test_group_check_removes_wrong_loops_and_readmits_gated_true_ones():
     for r in true:
         reference.add_loop(r.match, r.query, r.result.T_match_query, r.result.information)
     def error(pg):
-        pg.optimize()
-        return np.mean([np.linalg.norm(pg.pose(i)[:3, 3] - gt[i][:3, 3]) for i in range(len(gt))])
+        est = pg.poses()  # converged (between relinearizations pose() is the linear solution)
+        return np.mean([np.linalg.norm(est[i][:3, 3] - gt[i][:3, 3]) for i in range(len(gt))])
     odometry = error(_graph(gt, drift_yaw=np.radians(0.02)))
     assert error(graph) == pytest.approx(error(reference), rel=0.05)
     assert error(graph) < 0.5 * odometry
@@ -168,3 +168,97 @@ def test_a_loop_the_graph_drops_is_marked_rejected():
     assert good.handle is not None and good.result.accepted
     assert bad.handle is None and not bad.result.accepted and "dropped by the pose graph" in bad.result.reason
     assert cons.summary()["real_out_of_graph"] == 1
+
+
+def test_group_check_is_local_on_a_long_graph_and_still_sorts_the_loops(monkeypatch):
+    """On a graph over twice the window the group check solves only the part near the new loops
+    (gnc_weights with keys); it still keeps the wrong loops out and the true ones in."""
+    gt = _route(420)
+    graph = _graph(gt, drift_yaw=np.radians(0.02))
+    cons = LoopConsistency(ConsistencyConfig(group_every_keyframes=1))
+    seen = []
+    gnc = graph.gnc_weights
+    monkeypatch.setattr(graph, "gnc_weights", lambda loops, p, keys=None: seen.append(keys) or gnc(loops, p, keys))
+    rng = np.random.default_rng(2)
+    true = [_loop(gt, q, q - 150) for q in range(350, 410, 6)]
+    wrong = [_loop(gt, q, q - 150, error=g.make(g.rot_z(rng.uniform(-3, 3)), [*rng.uniform(-8, 8, 2), 0]))
+             for q in range(353, 410, 12)]
+    for rec in wrong[:2] + true + wrong[2:]:
+        cons.offer(graph, rec)
+        graph.optimize()
+        cons.group_check(graph)
+    assert seen and all(k is not None and len(k) < len(gt) / 2 for k in seen)
+    assert all(r.result.accepted and r.handle is not None for r in true)
+    assert not any(r.result.accepted or r.handle is not None for r in wrong)
+    cons.group_check(graph, everything=True)  # the end of a run: every loop, the whole graph
+    assert seen[-1] is None and all(r.handle is not None for r in true)
+
+
+def _growing_graph(gt, drift_yaw=0.0):
+    """An odometry graph that `extend(n)` grows to n keyframes (each step biased by drift_yaw)."""
+    graph = PoseGraph("cauchy", 1.0, extra_iterations=3)
+    graph.add_keyframe(0, gt[0].copy())
+    info, state = sigmas_to_information(ROT, TRANS), {"est": gt[0].copy()}
+
+    def extend(n):
+        for i in range(len(graph), n):
+            rel = g.inv(gt[i - 1]) @ gt[i] @ g.make(g.rot_z(drift_yaw))
+            state["est"] = state["est"] @ rel
+            graph.add_keyframe(i, state["est"])
+            graph.add_odometry(i - 1, i, rel, info)
+        graph.optimize()
+    return graph, extend
+
+
+def test_group_check_during_a_run_does_not_grow_with_the_map(monkeypatch):
+    """As the map grows from 200 to 900 keyframes, each group check during the run solves GNC on
+    the keyframes near its fresh loops only: a key set no larger than two windows around the one
+    fresh loop's keyframes, the same at 900 keyframes as at 200 (a global check: keys None)."""
+    gt = _route(900)
+    graph, extend = _growing_graph(gt, drift_yaw=np.radians(0.01))
+    window = 25
+    cons = LoopConsistency(ConsistencyConfig(group_every_keyframes=1, group_window_keyframes=window))
+    seen = []
+    gnc = graph.gnc_weights
+    monkeypatch.setattr(graph, "gnc_weights",
+                        lambda loops, p, keys=None: seen.append((len(graph), keys, len(loops))) or gnc(loops, p, keys))
+    for q in range(200, 900, 35):
+        extend(q + 1)
+        cons.offer(graph, _loop(gt, q, q - 150))
+        graph.optimize()
+        cons.group_check(graph)
+    assert len(seen) == 20 and all(keys is not None for _, keys, _ in seen)
+    assert all(len(keys) <= 2 * (2 * window + 1) for _, keys, _ in seen)
+    early = [len(keys) for size, keys, _ in seen if size < 400]
+    late = [len(keys) for size, keys, _ in seen if size > 700]
+    assert early and late and max(late) <= max(early)
+    assert all(n <= 3 for _, _, n in seen)  # the fresh loop and the ones near it, not all 20
+    cons.group_check(graph, everything=True)  # the end of the run: global
+    assert seen[-1][1] is None and seen[-1][2] == 20
+
+
+def test_a_wrong_loop_far_from_the_fresh_ones_is_caught_at_the_end():
+    """A wrong loop (a 4 m slide) that nothing contradicted when it was fresh enters the graph;
+    the true loops that later contradict it are over a window away from it, so no check during
+    the run looks at it again and it stays in. The end-of-run check (global) takes it out and
+    keeps every true loop in the graph."""
+    gt = _route(320)
+    graph, extend = _growing_graph(gt, drift_yaw=np.radians(0.02))
+    cons = LoopConsistency(ConsistencyConfig(enabled=False, group_every_keyframes=1, group_window_keyframes=25))
+    extend(231)
+    wrong = _loop(gt, 230, 80, error=g.make(t=[4.0, 0, 0]))
+    cons.offer(graph, wrong)
+    graph.optimize()
+    cons.group_check(graph)
+    assert wrong.handle is not None  # alone, it contradicts nothing
+    true = [_loop(gt, q, q - 150) for q in (*range(170, 201, 6), *range(260, 320, 6))]
+    assert all(min(abs(r.query - 230), abs(r.match - 80)) > 25 for r in true)
+    for rec in true:
+        extend(rec.query + 1)
+        cons.offer(graph, rec)
+        graph.optimize()
+        cons.group_check(graph)
+    assert wrong.handle is not None  # never in a check during the run again
+    cons.group_check(graph, everything=True)
+    assert wrong.handle is None and not wrong.result.accepted and GROUP_REASON in wrong.result.reason
+    assert all(r.handle is not None and r.result.accepted for r in true)

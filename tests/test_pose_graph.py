@@ -298,3 +298,40 @@ def test_odometry_gtsam_cannot_solve_is_a_graph_error_not_a_traceback():
     # finds it indeterminate after ~90 keyframes; no loop to leave out, no edge weaker than another
     with pytest.raises(GraphError, match="cannot be solved .*times.txt"):
         _chain(n=120, rot_sigma=0.01, trans_sigma=0.01)
+
+
+def test_loops_wait_for_loop_every_keyframes_and_poses_take_them_at_once():
+    """loop_every: an added loop leaves iSAM2 (and `pose`) untouched until that many keyframes have
+    come since loops last went in; `poses` puts the held ones in at once; a held loop removed
+    never reaches iSAM2; the estimate, once in, is the one of a loop added at once."""
+    gt = _square_loop(6)
+    loop_info = sigmas_to_information(0.005, 0.02)
+    first = len(gt) - 6  # the loop at keyframe 18 of 24
+
+    def run(loop_every, remove=False):
+        graph = PoseGraph("cauchy", 3.0, extra_iterations=10, loop_every=loop_every)
+        est = gt[0].copy()
+        graph.add_keyframe(0, est)
+        seen = []
+        for i in range(1, len(gt)):
+            rel = g.inv(gt[i - 1]) @ gt[i] @ g.make(g.rot_z(0.01), [0.05, 0, 0])
+            est = est @ rel
+            graph.add_keyframe(i, est)
+            graph.add_odometry(i - 1, i, rel, sigmas_to_information(0.01, 0.05))
+            if i == first:
+                handle = graph.add_loop(0, i, g.inv(gt[0]) @ gt[i], loop_info)
+                if remove:
+                    graph.remove_loop(handle)
+            graph.optimize()
+            if i >= first:
+                seen.append(graph.pose(first)[:3, 3].copy())
+        return graph, seen
+
+    at_once, seen_now = run(1)
+    held, seen_held = run(100)  # more keyframes than the run has: held until `poses`
+    odometry, seen_odom = run(100, remove=True)
+    assert np.allclose(seen_held[0], seen_odom[0]) and np.allclose(seen_held[-1], seen_odom[-1])
+    assert not np.allclose(seen_now[0], seen_odom[0], atol=0.05)
+    assert held.num_loops == 1 and odometry.num_loops == 0
+    assert _mean_error(held, gt) == pytest.approx(_mean_error(at_once, gt), abs=1e-3)
+    assert _mean_error(odometry, gt) > 2 * _mean_error(held, gt)

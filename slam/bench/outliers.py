@@ -63,7 +63,8 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
                                                      "inject_kind": kind})
     consistency = LoopConsistency(cons_cfg)
     pg = config.pose_graph
-    graph = PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations)
+    graph = PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
+                       loop_every=pg.loop_every_keyframes)
     selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
     keyframes: list[Keyframe] = []
     by_scan: dict[int, int] = {}
@@ -95,7 +96,7 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
         graph.optimize()
         if consistency.keyframe_done():
             consistency.group_check(graph)
-    consistency.group_check(graph)
+    consistency.group_check(graph, everything=True)
     est = graph.poses()
     return np.array([k.scan for k in keyframes]), np.stack([est[k.id] for k in keyframes]), consistency.summary()
 

@@ -185,7 +185,8 @@ class _Backend:
     def __init__(self, kind: str, config: SlamConfig, first_pose: np.ndarray):
         pg = config.pose_graph
         self.first_pose = first_pose
-        self.graph = PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations)
+        self.graph = PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
+                                loop_every=pg.loop_every_keyframes)
         self.checks = LoopConsistency(config.consistency) if kind == "checks" else None
         self.seconds: dict[str, list[float]] = {"update": [], "offer": [], "optimize": [], "group_check": []}
         self.group_ran: list[bool] = []
@@ -225,7 +226,7 @@ class _Backend:
         """The end of the run, as SlamPipeline.finish: a last group check, optimize, settle (not in the stats)."""
         if self.checks is not None:
             t0 = time.perf_counter()
-            self.checks.group_check(self.graph)
+            self.checks.group_check(self.graph, everything=True)
             self.graph.optimize()
             self.checks.settle(self.graph)
             self.final_group_check_s = time.perf_counter() - t0

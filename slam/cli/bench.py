@@ -195,33 +195,31 @@ def bench_scale_cmd(size: int = typer.Option(10000, help="keyframes to replay"),
                     checkpoints: str = typer.Option("1000,2000,5000,10000", help="report at these map sizes"),
                     window: int = typer.Option(500, help="stats over this many keyframes before each checkpoint"),
                     loop_every: int = typer.Option(5, help="at most one loop per this many keyframes"),
+                    wrong_share: float = typer.Option(0.05, help="share of the loops that are wrong"),
+                    consistency: bool = typer.Option(True, help="the default back-end (gate and group check in "
+                                                                "front of the graph); --no-consistency: the bare graph"),
+                    compare: bool = typer.Option(False, help="both back-ends, interleaved on the same measurements"),
                     backend: str = typer.Option("auto", help="descriptor index: auto | faiss | numpy"),
                     config: Optional[Path] = typer.Option(None, "--config", "-c"),
                     seed: int = typer.Option(0),
                     output: Optional[Path] = typer.Option(None, "--output", "-o", help="JSON report"),
                     progress: bool = typer.Option(True)) -> None:
-    """Retrieval and iSAM2 graph-update time and memory as a synthetic map grows (no scans)."""
-    from slam.bench.scale import replay
+    """Retrieval, graph update (the default back-end's, consistency checks included) and memory as a
+    synthetic map grows (no scans)."""
+    from slam.bench.scale import BACKENDS, print_report, replay
     from slam.bench.progress import progress_bar
     from slam.config import load_config
 
     marks = [int(v) for v in checkpoints.split(",") if v.strip()]
-    bar, report_progress = progress_bar("bench scale", "it", progress)
+    backends = BACKENDS if compare else ("checks",) if consistency else ("bare",)
+    bar, report_progress = progress_bar("bench scale", "kf", progress)
     try:
         result = replay(load_config(config), size=size, checkpoints=marks, window=window, seed=seed,
-                        loop_every=loop_every, index_backend=backend, progress=report_progress)
+                        loop_every=loop_every, index_backend=backend, progress=report_progress, backends=backends,
+                        wrong_share=wrong_share)
     finally:
         bar.close()
-    def med(part):
-        return None if part is None else part["median_ms"]
-
-    rows = [(c["keyframes"], c["loops"], c["retrieval"]["median_ms"], c["retrieval"]["p95_ms"],
-             c["graph_update"]["median_ms"], c["graph_update"]["p95_ms"], med(c["graph_update_no_loop"]),
-             med(c["graph_update_with_loop"]), c["rss_mb"]) for c in result["checkpoints"]]
-    print_table(f"scale replay (index {result['params']['index_backend']}; ms over the last {window} keyframes; "
-                 "targets at 10k: retrieval < 2 ms, graph update median < 20 ms, memory < 4 GB)",
-                 ("keyframes", "loops", "retrieval med", "retrieval p95", "graph med", "graph p95",
-                  "graph med, no loop", "graph med, loop", "RSS MB"), rows)
+    print_report(result)
     output = output or Path("results/bench_scale") / f"{time.strftime('%Y%m%d_%H%M%S')}.json"
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2))
