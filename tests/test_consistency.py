@@ -133,9 +133,11 @@ def test_injected_wrong_loops_do_not_reach_the_map(tmp_path):
 
     simulate(tmp_path / "w", seed=3, params=SimParams(num_scans=30, num_beams=16, azimuth_steps=400))
     dataset = get_dataset("kitti", tmp_path / "w", sequence="00")
-    # pse-match: in this 30-scan 16-beam world its one candidate under its threshold (0.77 < 0.8) is the
-    # loop to plant wrong copies of; pse-match-sc puts every candidate here above its own (1.18-1.27)
-    close = {"exclusion_keyframes": 3, "exclusion_seconds": 0.5, "descriptor": "pse-match"}
+    # the test is about the checks, not the descriptor: scan-context with its distance gate opened, so
+    # that this 30-scan 16-beam straight drive (keyframes 12 m apart, distances 0.64-0.69) sends its
+    # candidates to ICP whatever a descriptor's threshold says about such a world
+    close = {"exclusion_keyframes": 3, "exclusion_seconds": 0.5, "descriptor": "scan-context",
+             "max_descriptor_distance": 0.75}
     raw = {"azimuth_timestamps": "always"}  # raw sweeps, said (30 straight scans: the check cannot tell)
     clean = run_sequence(dataset, load_config(None, loop_closure=close, data=raw), tmp_path / "clean", progress=False)
     dirty = run_sequence(dataset, load_config(None, loop_closure=close, data=raw, consistency={"inject_outliers": 0.5}),

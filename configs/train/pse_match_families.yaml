@@ -1,11 +1,13 @@
-# Third stage of the shipped weights (issue 21): fine-tune the second stage on three world families'
-# worth of variety: the town and the suburb (slam/simulation/families.py), 5-scan local maps and
-# single scans, grids from both the dataset labels and the geometric segmenter. The industrial family
+# Third stage of the shipped weights (issue 21): fine-tune the second stage on two world families,
+# the town and the suburb (slam/simulation/families.py), with 5-scan local maps and single scans, grids from both the dataset labels and the geometric segmenter. The industrial family
 # is never trained on: its world 900 chooses the epoch (epoch 0 is the starting weights), its worlds
 # >= 1000 measure.
-#   pse-slam train --config configs/train/pse_match_families.yaml --init default \
+# It starts from the second stage's weights (runs/pse_match_refine/best.pt, which shipped before it):
+#   pse-slam train --config configs/train/pse_match_families.yaml --init runs/pse_match_refine/best.pt \
 #       --worlds 100-101,suburb:100-103 --single-scans 100,suburb:100-101 --segmenters geometric,labels \
-#       --val-world industrial:900 --out runs/pse_match_families
+#       --val-world industrial:900 --out runs/pse_match_families --weights-out loopclosure/weights/pse_match.pt
+# 6 x 150 steps (4 min each) after 25 min of ray casting and projection: about 55 min on 2 busy CPU cores;
+# the best epoch was 2 (validation recall@1 0.757 at epoch 0 -> 0.787).
 seed: 2
 epochs: 6
 steps_per_epoch: 150
