@@ -7,7 +7,7 @@ of random wrong loops planted, under each consistency setting.
 RESULTS is a results folder of `pse-slam run` (it needs loops.csv's `verified` and
 `information` columns, written since the consistency release); DATA the dataset with ground
 truth. The graph is rebuilt from the run's odometry (odometry_kitti.txt, the run's keyframe
-rule and noise model), and every loop ICP verified is offered in query order, as the pipeline
+rule, and each edge's information from odometry_edges.csv, else the fixed noise model), and every loop ICP verified is offered in query order, as the pipeline
 does, with `consistency.inject_outliers` wrong loops alongside (random older keyframe, any
 yaw, within inject_max_m). No ICP runs, so a sweep takes seconds. Modes: gate+gnc (default
 config), gnc (no Mahalanobis gate), gate (no group check), kernel (neither: the robust kernel
@@ -40,7 +40,9 @@ MODES = {"gate+gnc": {}, "gnc": {"enabled": False}, "gate": {"group_check": "non
 
 
 def load_run(results: Path, dataset):
-    """(config, odometry (N,4,4) in the run's world, verified loops as (query scan, match scan, T, info))."""
+    """(config, odometry (N,4,4) in the run's world, verified loops as (query scan, match scan, T, info),
+    {(from scan, to scan): information} of the run's keyframe edges (odometry_edges.csv; empty for
+    a run older than it))."""
     config = load_config(results / "config.yaml")
     gt = dataset.gt_poses
     odom = geometry.inv(gt[0]) @ dataset.from_gt_frame(read_kitti_poses(results / "odometry_kitti.txt"))
@@ -53,12 +55,19 @@ def load_run(results: Path, dataset):
                 continue
             loops.append((int(row["query"]), int(row["match"]), loop_pose_from_row(row),
                           information_from_row(row["information"])))
-    return config, odom, loops
+    edges = {}
+    if (results / "odometry_edges.csv").is_file():
+        from slam.odometry.edges import read_edges
+
+        edges = {(e.from_scan, e.to_scan): e.information for e in read_edges(results / "odometry_edges.csv")}
+    return config, odom, loops, edges
 
 
 def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: int,
-           kind: str = "random") -> tuple[np.ndarray, list, dict]:
-    """Keyframe scans, final keyframe poses and consistency summary of one replay."""
+           kind: str = "random", edges: dict | None = None) -> tuple[np.ndarray, list, dict]:
+    """Keyframe scans, final keyframe poses and consistency summary of one replay. edges: the run's
+    keyframe-edge information by (from scan, to scan), used where the replay's keyframes are the
+    run's (else the fixed noise model)."""
     cons_cfg = config.consistency.model_copy(update={**mode, "inject_outliers": fraction, "inject_seed": seed,
                                                      "inject_kind": kind})
     consistency = LoopConsistency(cons_cfg)
@@ -84,7 +93,8 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
                            if kf.id else kf.T_odom)
         if kf.id:
             T_rel = geometry.inv(keyframes[kf.id - 1].T_odom) @ kf.T_odom
-            graph.add_odometry(kf.id - 1, kf.id, T_rel, odometry_information(pg, T_rel))
+            info = (edges or {}).get((keyframes[kf.id - 1].scan, kf.scan))
+            graph.add_odometry(kf.id - 1, kf.id, T_rel, odometry_information(pg, T_rel) if info is None else info)
         offered = [LoopRecord(kf.id, mid, kf.scan, mscan, 0.0,
                               VerificationResult(True, T, info, 1.0, 0.0, 1.0, "accepted"))
                    for mid, mscan, T, info in per_query.get(kf.id, [])]
@@ -113,7 +123,7 @@ def main(argv=None) -> None:
     ap.add_argument("-o", "--output", type=Path)
     args = ap.parse_args(argv)
     dataset = get_dataset("kitti", args.data, sequence=args.sequence)
-    config, odom, loops = load_run(args.results, dataset)
+    config, odom, loops, edges = load_run(args.results, dataset)
     gt = geometry.inv(dataset.gt_poses[0]) @ dataset.gt_poses
     fractions = [float(f) for f in args.fractions.split(",")]
     rows = []
@@ -123,7 +133,7 @@ def main(argv=None) -> None:
     for name in args.modes.split(","):
         clean = None
         for f in fractions:
-            scans, poses, summary = replay(config, odom, loops, MODES[name], f, args.seed, args.kind)
+            scans, poses, summary = replay(config, odom, loops, MODES[name], f, args.seed, args.kind, edges)
             err = ate(gt[scans], poses).trans.rmse
             clean = err if clean is None else clean
             row = {"mode": name, "kind": args.kind, "fraction": f, "ate_m": err, "ratio": err / clean, **summary}
