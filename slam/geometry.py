@@ -211,3 +211,22 @@ def voxel_downsample(points: np.ndarray, voxel: float, *extras: np.ndarray | Non
     if not isinstance(rows, slice):
         idx = rows[idx]
     return (points[idx], *(None if e is None else e[idx] for e in extras), idx)
+
+
+_TRIU6 = np.triu_indices(6)
+
+
+def triu_text(M: np.ndarray) -> str:
+    """A symmetric (6,6) matrix as text: its upper triangle, row-major, 21 numbers (loops.csv's and
+    odometry_edges.csv's `information` cells)."""
+    return " ".join(f"{v:.6g}" for v in np.asarray(M)[_TRIU6])
+
+
+def from_triu_text(text: str) -> np.ndarray:
+    """The symmetric (6,6) matrix of a `triu_text` string; ValueError unless 21 finite numbers."""
+    values = np.array(text.split(), dtype=float)
+    if values.shape != (21,) or not np.isfinite(values).all():
+        raise ValueError("expected 21 finite numbers")
+    M = np.zeros((6, 6))
+    M[_TRIU6] = values
+    return M + np.triu(M, 1).T

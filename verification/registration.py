@@ -5,7 +5,7 @@ Jacobians are [R skew(p), -R]), which is GTSAM's Pose3 tangent order and retract
 Hessian it returns is already an information matrix in GTSAM order, up to scale: small_gicp's
 GICP weights are unit-free (each point's covariance is normalised to eigenvalues 1e-3, 1, 1), so
 the estimate's covariance in metres and radians is s^2 H^-1, s^2 the residual variance in those
-weights (see `RegistrationOutput.error`, `verification.verifier.registration_covariance`).
+weights (see `RegistrationOutput.error`, `registration_covariance`).
 """
 from __future__ import annotations
 
@@ -201,3 +201,21 @@ class Registration:
     def align(self, source_points: np.ndarray, target_points: np.ndarray, T_init: np.ndarray) -> RegistrationOutput:
         """Pose of the source (query) cloud in the target (match) frame; (N,3) and (M,3) points in metres."""
         return self.align_prepared(self.prepare(source_points), self.prepare(target_points), T_init)
+
+
+def registration_covariance(out: RegistrationOutput) -> np.ndarray | None:
+    """(6,6) covariance of a registration's pose, rotation (rad) first then translation (m), were
+    its residuals independent: s^2 H^-1, with s^2 = 2 error / (residual_dim num_inliers - 6) the
+    variance of one residual component in the weights the Hessian H was built with (least squares'
+    unbiased estimate). Metric whatever the weights' scale: scaling them scales s^2 and H alike.
+    None where H is not positive definite (or not finite) or there are too few inliers."""
+    H = 0.5 * (np.asarray(out.H, dtype=float) + np.asarray(out.H, dtype=float).T)
+    dof = out.residual_dim * out.num_inliers - 6
+    if dof <= 0 or not np.isfinite(out.error) or not np.isfinite(H).all():
+        return None
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        return None
+    L_inv = np.linalg.inv(L)
+    return (2.0 * out.error / dof) * (L_inv.T @ L_inv)

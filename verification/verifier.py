@@ -12,7 +12,8 @@ from slam.config import VerificationConfig
 from slam.geometry import pose_error, transform_points
 from verification.acceptance import Acceptance
 from verification.initial_guess import CHAIN
-from verification.registration import PreparedCloud, Registration, RegistrationOutput
+from verification.registration import (  # registration_covariance: also this module's interface
+    PreparedCloud, Registration, RegistrationOutput, registration_covariance)
 from verification.types import VerificationResult
 
 logger = logging.getLogger(__name__)
@@ -172,24 +173,6 @@ class Verifier:
                    "translation_ratio": translation_conditioning(out.H),
                    "registration_covariance": registration_covariance(out)},
         )
-
-
-def registration_covariance(out: RegistrationOutput) -> np.ndarray | None:
-    """(6,6) covariance of a registration's pose, rotation (rad) first then translation (m), were
-    its residuals independent: s^2 H^-1, with s^2 = 2 error / (residual_dim num_inliers - 6) the
-    variance of one residual component in the weights the Hessian H was built with (least squares'
-    unbiased estimate). Metric whatever the weights' scale: scaling them scales s^2 and H alike.
-    None where H is not positive definite (or not finite) or there are too few inliers."""
-    H = 0.5 * (np.asarray(out.H, dtype=float) + np.asarray(out.H, dtype=float).T)
-    dof = out.residual_dim * out.num_inliers - 6
-    if dof <= 0 or not np.isfinite(out.error) or not np.isfinite(H).all():
-        return None
-    try:
-        L = np.linalg.cholesky(H)
-    except np.linalg.LinAlgError:
-        return None
-    L_inv = np.linalg.inv(L)
-    return (2.0 * out.error / dof) * (L_inv.T @ L_inv)
 
 
 def translation_conditioning(H: np.ndarray) -> float:

@@ -2,7 +2,7 @@
 
 Each scan's step covariance (the odometry's registration, `OdometryResult.covariance`, or an
 external odometry's, `ExternalOdometry.covariances`) is compounded along the edge with the adjoint
-(`slam.odometry.external.compound_covariance`); an edge with a step that has none takes the fixed
+(`slam.odometry.covariance.compound_covariance`); an edge with a step that has none takes the fixed
 noise model (`slam.pose_graph.odometry_information`). What each edge got is kept as an
 `OdometryEdge`, written to the results folder (`odometry_edges.csv`) for `slam.bench.nees`.
 """
@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slam.odometry.external import compound_covariance
+from slam import geometry
+from slam.odometry.covariance import compound_covariance
 
 EDGE_COLUMNS = ["from_scan", "to_scan", "source", "jump", "information"]
-_TRIU = np.triu_indices(6)
 
 
 @dataclass
@@ -66,15 +66,12 @@ def write_edges(path: Path, edges: list[OdometryEdge]) -> None:
         out = csv.writer(f)
         out.writerow(EDGE_COLUMNS)
         for e in edges:
-            out.writerow([e.from_scan, e.to_scan, e.source, int(e.jump),
-                          " ".join(f"{v:.6g}" for v in np.asarray(e.information)[_TRIU])])
+            out.writerow([e.from_scan, e.to_scan, e.source, int(e.jump), geometry.triu_text(e.information)])
     tmp.replace(path)
 
 
 def read_edges(path: Path) -> list[OdometryEdge]:
     """The rows of an odometry_edges.csv."""
-    from slam.results.writer import information_from_row
-
     with open(path, newline="") as f:
-        return [OdometryEdge(int(r["from_scan"]), int(r["to_scan"]), information_from_row(r["information"]),
+        return [OdometryEdge(int(r["from_scan"]), int(r["to_scan"]), geometry.from_triu_text(r["information"]),
                              r["source"], r["jump"] == "1") for r in csv.DictReader(f)]

@@ -20,7 +20,7 @@ class OdometryResult:
     sigma: KISS-ICP's adaptive correspondence threshold (m), a proxy of registration uncertainty.
     covariance: (6,6) covariance of the step from the previous scan, GTSAM order (rotation rad
         first, then translation m), right perturbation (the scan's body frame): the registration's
-        s^2 H^-1 (`verification.verifier.registration_covariance`), not yet inflated. None where the
+        s^2 H^-1 (`verification.registration.registration_covariance`), not yet inflated. None where the
         odometry gives none (KISS-ICP has no Hessian; the first scan; a failed registration).
     """
 
@@ -175,8 +175,7 @@ def step_covariance(result, T: np.ndarray) -> np.ndarray | None:
     """(6,6) covariance of a frame-to-map registration's pose T (small_gicp result: H, error,
     num_inliers), in the scan's body frame, taken as that of the step from the previous scan (the
     map holds the previous scans where they were registered); None where H is not positive definite."""
-    from verification.registration import RESIDUAL_DIMS, RegistrationOutput
-    from verification.verifier import registration_covariance
+    from verification.registration import RESIDUAL_DIMS, RegistrationOutput, registration_covariance
 
     out = RegistrationOutput(T=T, converged=bool(result.converged), H=np.asarray(result.H),
                              num_inliers=int(result.num_inliers), error=float(result.error),

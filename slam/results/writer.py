@@ -18,7 +18,6 @@ from slam.loops import LoopRecord
 
 LOOP_COLUMNS = ["query", "match", "distance", "fitness", "rmse", "overlap", "accepted", "reason",
                 "x", "y", "z", "qx", "qy", "qz", "qw", "chi2", "verified", "information"]
-_TRIU = np.triu_indices(6)
 
 
 def results_dir(output: Path | None, name: str) -> Path:
@@ -149,7 +148,7 @@ def _loop_row(rec: LoopRecord) -> list:
     return [rec.query_scan, rec.match_scan, f"{rec.distance:.6g}", f"{r.fitness:.4f}", f"{r.rmse:.4f}",
             f"{r.overlap:.4f}", int(r.accepted), r.reason, *(f"{v:.9g}" for v in geometry.to_xyz_quat(r.T_match_query)),
             "" if rec.chi2 is None else f"{rec.chi2:.4g}", int(rec.verified),
-            " ".join(f"{v:.6g}" for v in np.asarray(r.information)[_TRIU])]
+            geometry.triu_text(r.information)]
 
 
 def loop_pose_from_row(row: dict) -> np.ndarray:
@@ -159,12 +158,7 @@ def loop_pose_from_row(row: dict) -> np.ndarray:
 
 def information_from_row(text: str) -> np.ndarray:
     """The (6,6) loop information of a loops.csv `information` cell (upper triangle, row-major)."""
-    values = np.array(text.split(), dtype=float)
-    if values.shape != (21,) or not np.isfinite(values).all():
-        raise ValueError("expected 21 finite numbers")
-    info = np.zeros((6, 6))
-    info[_TRIU] = values
-    return info + np.triu(info, 1).T
+    return geometry.from_triu_text(text)
 
 
 def _json_default(value):
