@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from slam.simulation.ground import StreetGrid, Terrain, add_ground
+from slam.simulation.ground import StreetGrid, Terrain, add_ground, town_layout
 from slam.simulation.mesh import BUILDING, FENCE, OTHER_STRUCTURE, POLE, VEGETATION, MeshBuilder
-from slam.simulation.town import World, _GridLot, add_margin_trees, add_tree, furnish_side, lot_spans, street_sides
+from slam.simulation.town import World, _GridLot, add_buildings, add_margin_trees, add_tree, furnish_side, street_sides
 
 if TYPE_CHECKING:
     from slam.simulation.params import SimParams
@@ -31,24 +31,12 @@ if TYPE_CHECKING:
 def build_family_world(params: SimParams, seed: int) -> World:
     """The suburb or industrial world of `seed` (params.world)."""
     rng = np.random.default_rng([seed, 0])
-    spans_x = rng.uniform(params.block_min_m, params.block_max_m, params.blocks_x) + params.road_width_m
-    spans_y = rng.uniform(params.block_min_m, params.block_max_m, params.blocks_y) + params.road_width_m
-    grid = StreetGrid(np.concatenate([[0.0], np.cumsum(spans_x)]), np.concatenate([[0.0], np.cumsum(spans_y)]),
-                      params.road_width_m / 2, params.sidewalk_width_m)
-    terrain = Terrain.random(rng, params.terrain_amplitude_m, params.terrain_wavelength_m)
+    grid, terrain = town_layout(params, rng)
     lot = {"suburb": _SuburbLot, "industrial": _IndustrialLot}[params.world]
     style = lot.draw_style(np.random.default_rng([seed, 11]))
     b = MeshBuilder()
     add_ground(b, grid, terrain, params)
-    inset = grid.road_half + grid.sidewalk
-    for i in range(len(grid.xs) - 1):
-        for j in range(len(grid.ys) - 1):
-            x0, x1, y0, y1 = grid.xs[i] + inset, grid.xs[i + 1] - inset, grid.ys[j] + inset, grid.ys[j + 1] - inset
-            along_x = (x1 - x0) >= (y1 - y0)
-            a0, a1, b0, b1 = (x0, x1, y0, y1) if along_x else (y0, y1, x0, x1)
-            for side in (0, 1):
-                for span in lot_spans(rng, params, a0, a1):
-                    lot(b, terrain, params, rng, span, (b0, b1), side, along_x, style).fill()
+    add_buildings(b, grid, terrain, params, rng, lambda *args: lot(*args, style))
     slots: list = []
     for _, _, o, u, n, length in street_sides(grid):
         furnish_side(b, grid, terrain, params, rng, o, u, n, length, slots)

@@ -56,6 +56,16 @@ class StreetGrid:
 
 
 
+def town_layout(p: SimParams, rng: np.random.Generator) -> tuple[StreetGrid, Terrain]:
+    """The street grid (blocks of block_min_m..block_max_m plus a road each way) and terrain of a town
+    or another world family, drawn from rng."""
+    spans_x = rng.uniform(p.block_min_m, p.block_max_m, p.blocks_x) + p.road_width_m
+    spans_y = rng.uniform(p.block_min_m, p.block_max_m, p.blocks_y) + p.road_width_m
+    grid = StreetGrid(np.concatenate([[0.0], np.cumsum(spans_x)]), np.concatenate([[0.0], np.cumsum(spans_y)]),
+                      p.road_width_m / 2, p.sidewalk_width_m)
+    return grid, Terrain.random(rng, p.terrain_amplitude_m, p.terrain_wavelength_m)
+
+
 def street_dist(v: np.ndarray, streets: np.ndarray) -> np.ndarray:
     """Distance (m) from coordinates v (any shape) to the nearest street centreline in `streets`."""
     return np.abs(np.subtract.outer(v, streets)).min(-1)

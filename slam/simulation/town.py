@@ -31,8 +31,10 @@ def add_tree(b: MeshBuilder, terrain: HeightField, rng: np.random.Generator, x: 
 
 
 def add_buildings(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimParams,
-                   rng: np.random.Generator) -> None:
-    """Two rows of lots per block, one facing each long side; each lot a building or a yard."""
+                   rng: np.random.Generator, lot: Callable[..., Lot] | None = None) -> None:
+    """Two rows of lots per block, one facing each long side; each lot a building or a yard (the
+    town's _GridLot, or `lot`, called with _GridLot's arguments, for another world family's)."""
+    make = lot or _GridLot
     inset = grid.road_half + grid.sidewalk
     for i in range(len(grid.xs) - 1):
         for j in range(len(grid.ys) - 1):
@@ -41,7 +43,7 @@ def add_buildings(b: MeshBuilder, grid: StreetGrid, terrain: Terrain, p: SimPara
             a0, a1, b0, b1 = (x0, x1, y0, y1) if along_x else (y0, y1, x0, x1)
             for side in (0, 1):
                 for span in lot_spans(rng, p, a0, a1):
-                    _GridLot(b, terrain, p, rng, span, (b0, b1), side, along_x).fill()
+                    make(b, terrain, p, rng, span, (b0, b1), side, along_x).fill()
 
 
 def lot_spans(rng: np.random.Generator, p: SimParams, a0: float, a1: float) -> Iterator[tuple[float, float]]:

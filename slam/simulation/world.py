@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from slam.simulation.ground import StreetGrid, Terrain, add_ground
+from slam.simulation.ground import add_ground, town_layout
 from slam.simulation.mesh import MeshBuilder
 from slam.simulation.town import World, add_buildings, add_street_furniture
 
@@ -41,11 +41,7 @@ def build_world(params: SimParams, seed: int) -> World:
                  len(world.car_slots))
         return world
     rng = np.random.default_rng([seed, 0])
-    spans_x = rng.uniform(params.block_min_m, params.block_max_m, params.blocks_x) + params.road_width_m
-    spans_y = rng.uniform(params.block_min_m, params.block_max_m, params.blocks_y) + params.road_width_m
-    grid = StreetGrid(np.concatenate([[0.0], np.cumsum(spans_x)]), np.concatenate([[0.0], np.cumsum(spans_y)]),
-                      params.road_width_m / 2, params.sidewalk_width_m)
-    terrain = Terrain.random(rng, params.terrain_amplitude_m, params.terrain_wavelength_m)
+    grid, terrain = town_layout(params, rng)
     b = MeshBuilder()
     add_ground(b, grid, terrain, params)
     add_buildings(b, grid, terrain, params, rng)
