@@ -46,7 +46,19 @@ class ExternalOdometryConfig(Section):
     sigma_m: float = Field(0.3, gt=0, description="odometry uncertainty per step given to the DOM when no "
                            "covariance comes with the poses (m; KISS-ICP's threshold plays this part otherwise)")
     use_covariance: bool = Field(True, description="keyframe edges from the per-step covariances, compounded "
-                                 "along the edge, when the odometry provides them, else the pose_graph noise model")
+                                 "along the edge, when the odometry provides them, else the drift model below")
+    drift_rot_deg_per_sqrt_m: float | None = Field(
+        None, gt=0, description="drift model of an external odometry whose poses carry no covariance (off by "
+        "default): a random walk, each keyframe edge's rotation sigma (deg, per axis) is this times sqrt(metres "
+        "travelled, at least drift_min_distance_m). 0.01 (with drift_trans_m_per_sqrt_m 0.1) fits A-LOAM: fitted with "
+        "perfect loops (slam.bench.oracle_loops) on KITTI 06, 07 and 09, checked on 00, 05 and 08 (docs/results.md "
+        "section 7); it is too stiff for an odometry that drifts more (a 0.03 deg/m heading bias then closes no "
+        "loop). null, or null drift_trans_m_per_sqrt_m: such edges take the fixed pose_graph.odom_* model")
+    drift_trans_m_per_sqrt_m: float | None = Field(
+        None, gt=0, description="drift model: translation sigma (m, per axis) of a keyframe edge per sqrt(metre) "
+        "(A-LOAM: 0.1)")
+    drift_min_distance_m: float = Field(0.5, gt=0, description="drift model: an edge shorter than this (a turn on "
+                                        "the spot, a stop) is given the sigmas of this distance")
     extrinsic: list[float] | None = Field(
         None, description="bag odometry: T_base_lidar, the LiDAR's pose in the frame the odometry poses "
         "(its child frame, e.g. base_link), as x y z roll pitch yaw (m, rad; R = Rz(yaw) Ry(pitch) Rx(roll), "
@@ -276,7 +288,8 @@ class PoseGraphConfig(Section):
     odom_trans_sigma_m: float = Field(0.05, gt=0, description="fixed model: odometry translation sigma per keyframe "
                                       "edge (floor; set for KISS-ICP, not fitted). Every edge's with odometry_covariance "
                                       "model, and the fallback where the odometry gives no covariance (kiss-icp, a "
-                                      "failed registration, a skipped scan, external poses without covariances)")
+                                      "failed registration, a skipped scan, external poses without covariances when "
+                                      "odometry.external.drift_* is null)")
     odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")
     odom_rot_sigma_deg: float = Field(0.05, gt=0, description="fixed model: odometry rotation sigma per edge (floor)")
     odom_rot_sigma_deg_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")

@@ -65,6 +65,25 @@ def odometry_information(config, T_rel: np.ndarray) -> np.ndarray:
     return sigmas_to_information(rot, trans)
 
 
+def drift_information(external, T_rel: np.ndarray) -> np.ndarray | None:
+    """The noise of a keyframe edge of an external odometry without covariances (external:
+    ExternalOdometryConfig): a random walk, per axis sigma = rate * sqrt(distance travelled, at least
+    drift_min_distance_m), as a diagonal (6,6) information; None when the drift model is off (either
+    rate null): the caller then takes the fixed model (`odometry_information`)."""
+    rot, trans = external.drift_rot_deg_per_sqrt_m, external.drift_trans_m_per_sqrt_m
+    if rot is None or trans is None:
+        return None
+    root = np.sqrt(max(float(np.linalg.norm(np.asarray(T_rel)[:3, 3])), external.drift_min_distance_m))
+    return sigmas_to_information(np.radians(rot) * root, trans * root)
+
+
+def external_edge_information(config, T_rel: np.ndarray) -> tuple[np.ndarray, str]:
+    """(information, source) of a keyframe edge of an external odometry that gave no covariance
+    (config: SlamConfig): the drift model ("drift") when set, else the fixed model ("model")."""
+    info = drift_information(config.odometry.external, T_rel)
+    return (odometry_information(config.pose_graph, T_rel), "model") if info is None else (info, "drift")
+
+
 class PoseGraph:
     """Incremental pose graph: add keyframes and factors, `optimize`, read 4x4 estimates.
 

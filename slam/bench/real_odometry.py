@@ -11,7 +11,9 @@ is scored against two ground truths: the KITTI file, and the poses the scans wer
 same but with z put on the synthetic ground, since KITTI's ground truth disagrees with itself in
 z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (off by more than
 slam.evaluation.loops.WRONG_LOOP_M or WRONG_LOOP_DEG) are counted against the cast poses: the
-scans' own truth. Each sequence resumes from what it wrote (the scans, then the run, then the scores).
+scans' own truth. Beside each score: the oracle bound (`slam.bench.oracle_loops.pipeline_bound`: the
+same graph with a perfect loop at every revisit), as a ratio to A-LOAM's ATE over the keyframes.
+Each sequence resumes from what it wrote (the scans, then the run, then the scores).
 """
 from __future__ import annotations
 
@@ -54,12 +56,16 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     accepted = [(int(r["query"]), int(r["match"]), geometry.from_xyz_quat(np.array([r[k] for k in "x y z qx qy qz qw".split()])))
                 for r in loops if int(r["accepted"])]
     row = {"sequence": seq, "scans": len(dataset), "loops_verified": len(loops), "loops_accepted": len(accepted)}
-    for name, gt in (("kitti_gt", dataset.gt_poses),
-                     ("cast_poses", dataset.from_gt_frame(read_kitti_poses(world / "poses" / "00_render.txt")))):
+    from slam.bench.oracle_loops import pipeline_bound
+
+    for name, gt_file_cam in (("kitti_gt", gt_file), ("cast_poses", world / "poses" / "00_render.txt")):
+        gt = dataset.from_gt_frame(read_kitti_poses(gt_file_cam)) if name == "cast_poses" else dataset.gt_poses
         traj = evaluate_trajectories(gt, est, odometry=odo)
         errors = accepted_loop_errors(accepted, gt)
+        bound_base, bound = pipeline_bound(read_kitti_poses(gt_file_cam), read_kitti_poses(odo_file), tr, config)
         row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
                      "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
+                     "bound_ratio": bound / bound_base, "bound_m": bound,
                      "wrong_loops": count_wrong_loops(errors),
                      "max_loop_error_m": max((e[0] for e in errors), default=None),
                      "max_loop_error_deg": max((e[1] for e in errors), default=None)}
@@ -81,14 +87,15 @@ def main() -> int:
 
     config = load_config(args.config)
     rows = [run_one(seq.strip(), args.output, args.real, config) for seq in args.sequences.split(",")]
-    print("| seq | scans | loops acc/verified | ATE A-LOAM (m) | ATE after (m) | after/before | wrong loops | "
-          "vs cast poses: ATE before / after (m), wrong |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| seq | truth | scans | loops acc/verified | ATE A-LOAM (m) | oracle bound | ATE after (m) | after/A-LOAM | "
+          "after/bound | wrong loops |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        k, c = r["kitti_gt"], r["cast_poses"]
-        print(f"| {r['sequence']} | {r['scans']} | {r['loops_accepted']}/{r['loops_verified']} | {k['ate_odometry_m']:.3f} | "
-              f"{k['ate_after_m']:.3f} | {k['ratio']:.2f} | {k['wrong_loops']} | "
-              f"{c['ate_odometry_m']:.3f} / {c['ate_after_m']:.3f}, {c['wrong_loops']} |")
+        for name in ("cast_poses", "kitti_gt"):
+            k = r[name]
+            print(f"| {r['sequence']} | {name} | {r['scans']} | {r['loops_accepted']}/{r['loops_verified']} | "
+                  f"{k['ate_odometry_m']:.3f} | {k['bound_ratio']:.2f}x | {k['ate_after_m']:.3f} | {k['ratio']:.2f}x | "
+                  f"{k['ratio'] / k['bound_ratio']:.2f} | {k['wrong_loops']} |")
     (args.output / "summary.json").write_text(json.dumps(rows, indent=2, default=float))
     return 0
 

@@ -2,7 +2,8 @@
 
 Each scan's step covariance (the odometry's registration, `OdometryResult.covariance`, or an
 external odometry's, `ExternalOdometry.covariances`) is compounded along the edge with the adjoint
-(`slam.odometry.covariance.compound_covariance`); an edge with a step that has none takes the fixed
+(`slam.odometry.covariance.compound_covariance`); an edge with a step that has none takes, from an
+external odometry, its drift model (`slam.pose_graph.external_edge_information`), else the fixed
 noise model (`slam.pose_graph.odometry_information`). What each edge got is kept as an
 `OdometryEdge`, written to the results folder (`odometry_edges.csv`) for `slam.bench.nees`.
 """
@@ -24,7 +25,8 @@ EDGE_COLUMNS = ["from_scan", "to_scan", "source", "jump", "information"]
 class OdometryEdge:
     """One keyframe edge as the graph got it: scans (input indices) of its two keyframes, its (6,6)
     information (GTSAM order, after any jump down-weighting), and where it came from: "registration"
-    (our odometry's Hessians), "external" (the poses' covariances) or "model" (the fixed model)."""
+    (our odometry's Hessians), "external" (the poses' covariances), "drift" (an external odometry's
+    drift model, odometry.external.drift_*) or "model" (the fixed model)."""
 
     from_scan: int
     to_scan: int
