@@ -253,8 +253,8 @@ class SlamPipeline:
         """The edge's information: the inverse of the compounded step covariances when every step had
         one, else, for external poses, the drift model (sigma = rate * sqrt(distance), per axis;
         odometry.external.drift_*) and otherwise the fixed noise model (sigma = floor + rate *
-        distance, per axis); divided by
-        jump_sigma_scale^2 when the odometry jumped on the way. Kept in `odometry_edges`."""
+        distance, per axis); divided by jump_sigma_scale^2 when the odometry jumped on the way. Kept
+        in `odometry_edges`."""
         pg, ext = self.config.pose_graph, self.config.odometry.external
         info, source = self._steps.information(), self._step_source
         if info is None:

@@ -212,6 +212,16 @@ class Trainer:
         return place_recall(describe_set(self.model, self.val_set.grids, self.device), self.val_set,
                             self.cfg.val_true_m)
 
+    def _keep(self, record: dict, score: float, meta: dict | None) -> None:
+        """Log an epoch's record, keep best.pt if its score is the best yet, write the checkpoint."""
+        self.history.append(record)
+        print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()), flush=True)
+        if score >= self.best:
+            self.best = score
+            save_model(self.out_dir / "best.pt", self.model,
+                       {**(meta or {}), "train": self.cfg.model_dump(), "epoch": record["epoch"], "validation": record})
+        self.save_checkpoint()
+
     def run(self, resume: bool = True, weights_out: Path | None = None, meta: dict | None = None) -> list[dict]:
         """Train the remaining epochs; return the per-epoch history. Writes checkpoint.pt every epoch,
         best.pt (best validation recall@1, or the last epoch without validation) and `weights_out`."""
@@ -227,13 +237,7 @@ class Trainer:
                 and self.rank == 0:
             # the starting weights' validation, as "epoch 0": a fine-tune that never beats it keeps them
             record = {"epoch": 0, **self.validate()}
-            self.history.append(record)
-            print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()),
-                  flush=True)
-            self.best = record.get("recall@1", -1.0)
-            save_model(self.out_dir / "best.pt", self.model, {**(meta or {}), "train": self.cfg.model_dump(),
-                                                               "epoch": 0, "validation": record})
-            self.save_checkpoint()
+            self._keep(record, record.get("recall@1", -1.0), meta)
         while self.epoch < self.cfg.epochs:
             t0 = time.time()
             if self.epoch > 0:
@@ -251,15 +255,7 @@ class Trainer:
                 continue
             record = {"epoch": self.epoch, **{k: v / steps for k, v in sums.items()}, **self.validate(),
                       "seconds": round(time.time() - t0, 1), "lr": self.sched.get_last_lr()[0]}
-            self.history.append(record)
-            score = record.get("recall@1", float(self.epoch))
-            print(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in record.items()),
-                  flush=True)
-            if score >= self.best:
-                self.best = score
-                save_model(self.out_dir / "best.pt", self.model,
-                           {**(meta or {}), "train": self.cfg.model_dump(), "epoch": self.epoch, "validation": record})
-            self.save_checkpoint()
+            self._keep(record, record.get("recall@1", float(self.epoch)), meta)
         if self.rank == 0 and weights_out is not None:
             import shutil
 
