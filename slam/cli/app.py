@@ -83,6 +83,18 @@ def csv_list(text: Optional[str], kind=float):
 
 
 
+def known_world(name: str) -> str:
+    """`name` if it is a world kind of the simulator (slam.simulation.params.WorldKind), else ConfigError."""
+    from typing import get_args
+
+    from slam.errors import ConfigError
+    from slam.simulation.params import WorldKind
+
+    if name not in get_args(WorldKind):
+        raise ConfigError(f"unknown world {name!r} (one of {', '.join(get_args(WorldKind))})")
+    return name
+
+
 def int_ranges(text: str) -> list[int]:
     """'100-103,900' -> [100, 101, 102, 103, 900]."""
     out = []

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from slam.cli.app import DATA_ARG, DESC_OPT, LOADER_OPT, SEQ_OPT, TOPIC_OPT, SET_OPT, cli_config, csv_list, bench_app, print_table, simulate_with_bar, user_errors
+from slam.cli.app import DATA_ARG, DESC_OPT, LOADER_OPT, SEQ_OPT, TOPIC_OPT, SET_OPT, cli_config, csv_list, known_world, bench_app, print_table, simulate_with_bar, user_errors
 
 @bench_app.command("places")
 @user_errors
@@ -33,15 +33,10 @@ def bench_places(output: Optional[Path] = typer.Option(None, "--output", "-o", h
     """Place-recognition recall@1/@10/@1% per (shift, turn) cell on unseen synthetic worlds, as the paper."""
     import time
 
-    from typing import get_args
-
     from slam.bench.places import make_setup, resolve_methods, run_bench
-    from slam.errors import ConfigError
-    from slam.simulation.params import SimParams, WorldKind
+    from slam.simulation.params import SimParams
 
-    if world not in get_args(WorldKind):
-        raise ConfigError(f"unknown world {world!r} (one of {', '.join(get_args(WorldKind))})")
-    sim = {} if world == "town" else {"sim": SimParams(world=world)}
+    sim = {} if known_world(world) == "town" else {"sim": SimParams(world=world)}
     setup = make_setup(quick, seeds=csv_list(seeds, int), spacing_m=spacing, shifts_m=csv_list(shifts),
                        turns_deg=csv_list(turns), max_places=max_places, local_maps=csv_list(local_maps, str), **sim)
     names = resolve_methods(quick, csv_list(methods, str))

@@ -6,7 +6,7 @@ from typing import Optional
 
 import typer
 
-from slam.cli.app import app, simulate_with_bar, user_errors
+from slam.cli.app import app, known_world, simulate_with_bar, user_errors
 
 
 @app.command()
@@ -30,14 +30,11 @@ def simulate(output: Path = typer.Argument(..., help="folder to write the KITTI-
                                                 "e.g. 08 for 08.txt)")) -> None:
     """Write a synthetic sequence (64-beam scans, labels, ground truth) in the KITTI layout: the town (or an
     aliasing world, --world) and its route, or a world laid along given poses (--along)."""
-    from typing import get_args
-
     from slam.errors import ConfigError
-    from slam.simulation import SimParams, WorldKind
+    from slam.simulation import SimParams
     from slam.simulation import simulate as run_simulation
 
-    if world not in get_args(WorldKind):
-        raise ConfigError(f"unknown world {world!r} (one of {', '.join(get_args(WorldKind))})")
+    known_world(world)
     if along is not None:
         if world != "town":
             raise ConfigError("--world is not available with --along")
