@@ -52,6 +52,7 @@ class LoopConsistency:
         self._real = self.injected = 0
         self._keyframes_since_group = 0
         self._new_since_group = 0
+        self._offered_now = False  # a loop was offered on this keyframe (the gate's joint marginal ran)
         self._checked = 0  # offered[:_checked] were there at the last group check
 
     @staticmethod
@@ -95,6 +96,7 @@ class LoopConsistency:
         """Record the offered loop; True if it passes the gate (or the gate is off). Does not touch the graph."""
         self.offered.append(rec)
         self._new_since_group += 1
+        self._offered_now = True
         if not rec.injected:
             self._real += 1
         if not self.config.enabled:
@@ -108,10 +110,16 @@ class LoopConsistency:
         return False
 
     def keyframe_done(self) -> bool:
-        """Count a keyframe; True when the group check is due."""
+        """Count a keyframe; True when the group check is due: group_every_keyframes since the last
+        one, on a keyframe no loop was offered on, or at most half that many keyframes later
+        whatever comes. The gate's and the group check's joint marginals (each tens of ms on a long
+        map) so fall on different keyframes instead of adding up on one."""
         self._keyframes_since_group += 1
+        offered, self._offered_now = self._offered_now, False
+        every = self.config.group_every_keyframes
         return (self.config.group_check != "none" and self._new_since_group > 0
-                and self._keyframes_since_group >= self.config.group_every_keyframes)
+                and self._keyframes_since_group >= every
+                and (not offered or self._keyframes_since_group >= every + every // 2))
 
     def _may_enter(self, rec: LoopRecord) -> bool:
         """Whether the group check may have the loop in the graph: it is there, or the gate did not
