@@ -220,3 +220,26 @@ def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_d
     d_turn, yaw = fused.distance(fused.describe(turned), da)
     assert d_turn < 0.5 * fused.distance(da, db)[0]
     assert abs(np.angle(np.exp(1j * (yaw - np.radians(-140.0))))) < np.radians(15)
+
+
+def test_on_a_drive_positives_are_revisits_and_passes_mark_them():
+    """A drive out and back along a street: the next keyframes (3 m on, most scans shared) are no
+    positives, the same spot on the way back is; the way back is pass 1 (the queries of
+    place_recall), the way out pass 0."""
+    from loopclosure.training.data import PlaceSet, TupleMiner
+    from slam.training.places import revisit_passes
+
+    x = np.r_[np.arange(0.0, 90.0, 3.0), np.arange(90.0, -1.0, -3.0)]
+    xy = np.stack([x, np.zeros_like(x)], 1).astype(np.float32)
+    travel = np.arange(len(x), dtype=np.float32) * 3.0
+    passes = revisit_passes(xy, travel, revisit_m=5.0, min_travel_gap_m=60.0)
+    assert passes[:30].sum() == 0  # the way out
+    far_back = (travel >= 90.0 + 60.0 - 0.1) & (x < 60.0)
+    assert (passes[far_back] == 1).all()
+    grids = np.zeros((len(x), 1, 2, 4, 4), np.float16)
+    places = PlaceSet("drive", grids, xy, passes, np.arange(len(x)), travel)
+    miner = TupleMiner(places, positive_m=9.0, negative_m=20.0, rng=np.random.default_rng(0), min_travel_gap_m=60.0)
+    assert all(np.all(np.abs(travel[p] - travel[k]) >= 60.0) for k, p in enumerate(miner.positives))
+    assert 1 not in miner.positives[0] and len(miner.positives[0]) > 0  # x=0: only the way back's x=0, 3, 6
+    no_gap = TupleMiner(places.subset(np.arange(len(x))), 9.0, 20.0, np.random.default_rng(0))
+    assert 1 in no_gap.positives[0]  # without the gap the next keyframe would be one

@@ -1,8 +1,11 @@
 """Place sets: projected local maps with their ground-truth positions, and tuple mining from them.
 
 A `PlaceSet` holds the semantic spherical grids of one world (or sequence): every map has a
-position in the plane, a pass (traversal) id and a place id. Positives of a map are maps of the
-same set within `positive_m`, negatives are those beyond `negative_m` (ground truth, in metres).
+position in the plane, a pass (traversal) id and a place id; the maps of a drive (a sequence's
+keyframes) also have the distance travelled to them. Positives of a map are maps of the same set
+within `positive_m`, negatives are those beyond `negative_m` (ground truth, in metres); on a drive,
+a positive must also be `min_travel_gap_m` of travel away (a revisit, not the next keyframe, whose
+map shares most of its scans).
 """
 from __future__ import annotations
 
@@ -18,19 +21,22 @@ from loopclosure.types import LocalMap
 
 @dataclass
 class PlaceSet:
-    """grids (M, A, 2, n, n) float16, xy (M, 2) float32 metres, pass_id (M,), place_id (M,)."""
+    """grids (M, A, 2, n, n) float16, xy (M, 2) float32 metres, pass_id (M,), place_id (M,);
+    travel (M,) metres driven to each map along one drive, or None (maps not from one drive)."""
 
     name: str
     grids: np.ndarray
     xy: np.ndarray
     pass_id: np.ndarray
     place_id: np.ndarray
+    travel: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xy)
 
     def subset(self, keep: np.ndarray) -> PlaceSet:
-        return PlaceSet(self.name, self.grids[keep], self.xy[keep], self.pass_id[keep], self.place_id[keep])
+        return PlaceSet(self.name, self.grids[keep], self.xy[keep], self.pass_id[keep], self.place_id[keep],
+                        None if self.travel is None else self.travel[keep])
 
     def distances(self) -> np.ndarray:
         """(M, M) ground-truth distances between the maps, metres."""
@@ -57,11 +63,13 @@ class TupleMiner:
     """
 
     def __init__(self, places: PlaceSet, positive_m: float, negative_m: float, rng: np.random.Generator,
-                 hard_pool: int = 10):
+                 hard_pool: int = 10, min_travel_gap_m: float = 0.0):
         self.places, self.rng, self.hard_pool = places, rng, hard_pool
         d = places.distances()
         self.negative_mask = d > negative_m
         positive = d < positive_m
+        if places.travel is not None:  # on a drive: revisits only
+            positive &= np.abs(places.travel[:, None] - places.travel[None]) >= min_travel_gap_m
         np.fill_diagonal(positive, False)
         self.positives = [np.flatnonzero(row) for row in positive]
         self.anchors = np.array([k for k, p in enumerate(self.positives) if len(p)], dtype=np.int64)

@@ -51,6 +51,8 @@ class TrainConfig(BaseModel):
     weight_decay: float = Field(1e-5, ge=0)
     positive_m: float = Field(6.0, gt=0)
     negative_m: float = Field(20.0, gt=0)
+    min_travel_gap_m: float = Field(60.0, ge=0, description="on a drive (sequence place sets), a positive is "
+                                    "at least this far along the drive: a revisit, not the next keyframe")
     val_true_m: float = Field(5.0, gt=0, description="a validation query is right within this distance")
     hard_pool: int = Field(10, ge=1)
     threads: int | None = Field(None, ge=1)
@@ -119,7 +121,8 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: cfg.final_lr_fraction + (
             1 - cfg.final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
         self.rng = np.random.default_rng([cfg.seed, self.rank])
-        self.miners = [TupleMiner(s, cfg.positive_m, cfg.negative_m, self.rng, cfg.hard_pool) for s in train_sets]
+        self.miners = [TupleMiner(s, cfg.positive_m, cfg.negative_m, self.rng, cfg.hard_pool, cfg.min_travel_gap_m)
+                       for s in train_sets]
         self.epoch, self.history, self.best = 0, [], -1.0
         self.init_weights = init_weights
         self.progress = progress and self.rank == 0

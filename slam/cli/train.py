@@ -22,6 +22,9 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
                                            "are used as well, as `describe` gets them"),
           val_world: Optional[str] = typer.Option("900", "--val-world", help="validation world seed (recall each "
                                                   "epoch), FAMILY:SEED for another family"),
+          val_sequence: Optional[Path] = typer.Option(None, "--val-sequence", help="validate on this KITTI-layout "
+                                                      "sequence's keyframe maps instead (its revisits against its "
+                                                      "first visits, the first --segmenters)"),
           sequence: list[Path] = typer.Option([], "--sequence", help="KITTI-layout sequence folder with ground "
                                               "truth (and labels/), used as well as / instead of worlds"),
           segmenters: str = typer.Option("labels", help="attribute sources of the training grids, comma-separated"),
@@ -83,20 +86,26 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
     for name in (s.strip() for s in segmenters.split(",") if s.strip()):
         sets += [place_set(world_cache(cache, seed, world_recipe(base, kind, single), report), name, net.grid,
                            net.max_range, net.zoom, report) for kind, seed, single in chosen]
-        sets += [sequence_place_set(p, name, net.grid, net.max_range, net.zoom, progress=report) for p in sequence]
+        sets += [sequence_place_set(p, name, net.grid, net.max_range, net.zoom,
+                                    min_travel_gap_m=cfg.min_travel_gap_m, progress=report) for p in sequence]
     if refine:
         sets = sets[:2]
     if not sets:
         raise ConfigError("nothing to train on: give --worlds or --sequence")
     val_set = None
-    if val is not None:
+    if val_sequence is not None:
+        val_set = sequence_place_set(val_sequence, segmenters.split(",")[0].strip(), net.grid, net.max_range,
+                                     net.zoom, min_travel_gap_m=cfg.min_travel_gap_m, progress=report)
+        val = ("sequence", val_sequence.name, False)
+    elif val is not None:
         val_set = place_set(world_cache(cache, val[1], world_recipe(base, val[0], False), report),
                             segmenters.split(",")[0].strip(), net.grid, net.max_range, net.zoom, report)
     typer.echo(f"training on {len(sets)} place sets ({sum(len(s) for s in sets)} maps), "
-               f"validating on {'%s world %d' % val[:2] if val is not None else 'nothing'}")
+               f"validating on {'%s %s' % val[:2] if val is not None else 'nothing'}")
     trainer = Trainer(cfg, sets, val_set, out, init_weights=init, progress=progress)
     meta = {"command": "pse-slam train " + " ".join(f"{k}={v}" for k, v in dict(
-        worlds=worlds, single_scans=single_scans, val_world=val_world, segmenters=segmenters, refine=refine,
+        worlds=worlds, single_scans=single_scans, val_world=val_world, val_sequence=val_sequence,
+        sequence=[str(p) for p in sequence], segmenters=segmenters, refine=refine,
         tiny=tiny).items()), "recipe": base.__dict__}
     history = trainer.run(resume=resume, weights_out=weights_out, meta=meta)
     if history:

@@ -86,8 +86,13 @@ def place_set(cache: Path, segmenter: str, grid: int, max_range: float, zoom: fl
 
 def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range: float, zoom: float,
                        spacing_m: float = 3.0, window_m: float = 20.0, voxel_size: float = 0.3,
-                       map_range: float = 60.0, progress: Progress | None = None) -> PlaceSet:
-    """Keyframe local maps of a KITTI-layout sequence with ground truth (poses/NN.txt or poses.txt)."""
+                       map_range: float = 60.0, revisit_m: float = 5.0, min_travel_gap_m: float = 60.0,
+                       progress: Progress | None = None) -> PlaceSet:
+    """Keyframe local maps of a KITTI-layout sequence with ground truth (poses/NN.txt or poses.txt),
+    built as the SLAM run's default builder does (every `spacing_m` of travel, the scans within
+    +-window_m/2 of travel, voxelised, cropped). Each map keeps the distance travelled to it; its
+    pass is 1 where the drive has been within revisit_m of it more than min_travel_gap_m of travel
+    before (a revisit: the queries of `place_recall`), else 0 (the first visit: its references)."""
     from loopclosure.semantics.base import get_segmenter
     from slam import geometry
     from loopclosure.projection import spherical_projection
@@ -118,6 +123,14 @@ def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range:
         xy.append(gt[k][:2, 3])
         if progress is not None:
             progress(f"sequence {Path(sequence_dir).name}", n_done + 1, len(keys))
-    m = len(grids)
-    return PlaceSet(str(sequence_dir), np.stack(grids), np.array(xy, np.float32), np.zeros(m, np.int16),
-                    np.arange(m, dtype=np.int32))
+    xy, travel = np.array(xy, np.float32), travelled[keys].astype(np.float32)
+    return PlaceSet(str(sequence_dir), np.stack(grids), xy, revisit_passes(xy, travel, revisit_m, min_travel_gap_m),
+                    np.arange(len(grids), dtype=np.int32), travel)
+
+
+def revisit_passes(xy: np.ndarray, travel: np.ndarray, revisit_m: float, min_travel_gap_m: float) -> np.ndarray:
+    """(M,) int16 pass of the maps of one drive at xy (M,2) after travel (M,) m: 1 where an earlier
+    map at least min_travel_gap_m of travel back lies within revisit_m, else 0."""
+    near = np.linalg.norm(xy[:, None] - xy[None], axis=-1) < revisit_m
+    earlier = travel[None, :] <= travel[:, None] - min_travel_gap_m  # [i, j]: j is that far before i
+    return (near & earlier).any(axis=1).astype(np.int16)
