@@ -262,7 +262,16 @@ class VerificationConfig(Section):
     covariance_inflation: float = Field(700.0, gt=0, description="the loop's covariance is this times the "
                                         "covariance its ICP residuals give (residual variance per inlier times the "
                                         "inverse GICP Hessian, metres and radians), as residuals of neighbouring "
-                                        "points are correlated; fitted so that loop errors match it (slam.bench.nees)")
+                                        "points are correlated, times (s / covariance_reference_m) ** "
+                                        "covariance_inflation_exponent with s that covariance's translation sigma per "
+                                        "axis; fitted so that loop errors match it (slam.bench.nees)")
+    covariance_inflation_exponent: float = Field(0.0, ge=0, description="how fast the inflation grows with the "
+                                                 "registration covariance's own translation sigma (a weaker "
+                                                 "registration's errors grow faster than its residuals show); 0: one "
+                                                 "inflation for all. Fitted on towns 1 and 3: 2.86 with "
+                                                 "covariance_inflation 2150 (docs/results.md 13.1, off by default)")
+    covariance_reference_m: float = Field(0.001, gt=0, description="the registration translation sigma (m) at "
+                                          "which the inflation is covariance_inflation")
     covariance_floor_m: float = Field(0.005, ge=0, description="translation sigma (m) added per axis to the loop's "
                                       "covariance, for errors the ICP residuals cannot show")
     covariance_floor_deg: float = Field(0.01, ge=0, description="rotation sigma (deg) added likewise")

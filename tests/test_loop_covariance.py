@@ -105,7 +105,8 @@ def test_verifier_covariance_is_inflated_registration_covariance_plus_floor():
     rng = np.random.default_rng(0)
     A = rng.normal(size=(6, 6))
     H = A @ A.T + 6 * np.eye(6)
-    verifier = get_verifier(covariance_inflation=50.0, covariance_floor_m=0.02, covariance_floor_deg=0.1)
+    verifier = get_verifier(covariance_inflation=50.0, covariance_inflation_exponent=0.0, covariance_floor_m=0.02,
+                            covariance_floor_deg=0.1)
     floor = np.diag([np.radians(0.1) ** 2] * 3 + [0.02**2] * 3)
     for weight in (1.0, 1e4):  # residual weights of another scale: error and Hessian scale alike
         out = RegistrationOutput(np.eye(4), True, H * weight, num_inliers=1000, error=300.0 * weight, residual_dim=1)
@@ -116,6 +117,57 @@ def test_verifier_covariance_is_inflated_registration_covariance_plus_floor():
     singular = RegistrationOutput(np.eye(4), True, np.diag([1.0, 1, 1, 1, 1, 0]), 1000, 300.0)
     assert registration_covariance(singular) is None and not verifier.information(singular).any()
 
+
+
+def test_inflation_grows_with_the_registrations_own_translation_sigma():
+    """With an exponent b, a registration whose covariance is 4x (sigma 2x) is inflated 2^b x more:
+    the loop's covariance is k (s / ref)^b C + floor, s = C's translation sigma per axis, and the
+    information is its inverse. At s = ref the inflation is k itself."""
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(6, 6))
+    H = (A @ A.T + 6 * np.eye(6)) * 1e6
+    k, b, ref = 300.0, 2.5, 0.001
+    verifier = get_verifier(covariance_inflation=k, covariance_inflation_exponent=b, covariance_reference_m=ref,
+                            covariance_floor_m=0.005, covariance_floor_deg=0.01)
+    floor = np.diag([np.radians(0.01) ** 2] * 3 + [0.005**2] * 3)
+    outs = [RegistrationOutput(np.eye(4), True, H, num_inliers=1000, error=e, residual_dim=1) for e in (300.0, 1200.0)]
+    C0, C1 = (registration_covariance(o) for o in outs)
+    np.testing.assert_allclose(C1, 4 * C0, rtol=1e-9)
+    f0, f1 = verifier.inflation(C0), verifier.inflation(C1)
+    assert f1 / f0 == pytest.approx(2.0**b, rel=1e-9)
+    s0 = np.sqrt(np.trace(C0[3:, 3:]) / 3)
+    assert f0 == pytest.approx(k * (s0 / ref) ** b, rel=1e-9)
+    for out, C, f in zip(outs, (C0, C1), (f0, f1)):
+        np.testing.assert_allclose(verifier.covariance(out), f * C + floor, rtol=1e-9)
+        np.testing.assert_allclose(verifier.information(out) @ verifier.covariance(out), np.eye(6), atol=1e-6)
+    at_ref = np.diag([1e-6] * 3 + [ref**2] * 3)
+    assert verifier.inflation(at_ref) == pytest.approx(k, rel=1e-9)
+    flat = get_verifier(covariance_inflation=k, covariance_inflation_exponent=0.0)
+    assert flat.inflation(C0) == flat.inflation(C1) == k
+
+
+def test_nees_bench_recovers_the_registration_covariance_and_fits_the_model():
+    """The bench undoes the verifier's inflation exactly (any exponent), and fitting loops whose
+    errors are drawn from k (s / ref)^b C + floor gives back b and k."""
+    from slam.bench.nees import fit_inflation_model, unscale
+
+    rng = np.random.default_rng(3)
+    k, b, ref = 800.0, 2.0, 0.001
+    verifier = get_verifier(covariance_inflation=k, covariance_inflation_exponent=b, covariance_reference_m=ref)
+    floor = verifier.floor
+    unit, errors = [], []
+    for _ in range(400):
+        A = rng.normal(size=(6, 6))
+        C = (A @ A.T + 3 * np.eye(6)) * 1e-7 * np.exp(rng.uniform(-2.5, 2.5))  # sigmas ~0.1-3 mm, 1e-4 rad
+        D = verifier.inflation(C) * C
+        np.testing.assert_allclose(unscale(D, k, b, ref), C, rtol=1e-9)
+        unit.append(C)
+        errors.append(rng.multivariate_normal(np.zeros(6), D + floor))
+    k_fit, b_fit = fit_inflation_model(errors, unit, floor, ref)
+    assert b_fit == pytest.approx(b, abs=0.25)
+    assert k_fit == pytest.approx(k, rel=0.35)
+    k_flat, b_flat = fit_inflation_model(errors, [verifier.inflation(C) * C for C in unit], floor, ref)
+    assert b_flat < 0.25  # the errors already match the inflated covariances: nothing left to grow
 
 def _conditioning(closed: bool, scale: float, noise: float, seed: int = 1) -> float:
     rng = np.random.default_rng(seed)

@@ -25,9 +25,14 @@ class Verifier:
     The values the config sets have no default here (nor in the stages): VerificationConfig holds
     them, and `get_verifier` builds a Verifier from it.
     registration, acceptance: the stages.
-    covariance_inflation: the loop's covariance is this times `registration_covariance` (the
-        covariance the final ICP stage's residuals give if they were independent; they are not:
-        neighbouring points share the local maps' errors), plus the floor.
+    covariance_inflation, covariance_inflation_exponent, covariance_reference_m: the loop's
+        covariance is `inflation(C)` times C = `registration_covariance` (the covariance the final
+        ICP stage's residuals give if they were independent; they are not: neighbouring points
+        share the local maps' errors), plus the floor, where inflation(C) = covariance_inflation
+        * (s / covariance_reference_m) ** covariance_inflation_exponent and s = sqrt(trace of C's
+        translation block / 3), C's own translation sigma per axis (m). Exponent 0: one inflation
+        for every loop. Above 0: a weaker registration (fewer inliers, larger residuals, a less
+        constrained scene) is inflated more, as its measured errors grow faster than C does.
     covariance_floor_m, covariance_floor_deg: a sigma per translation (m) and rotation (deg) axis
         added (as variance) to the loop's covariance, for what the residuals cannot show.
     max_correction_m, max_correction_deg: reject when ICP moved farther than this from the guess
@@ -49,6 +54,8 @@ class Verifier:
         acceptance: Acceptance,
         *,
         covariance_inflation: float,
+        covariance_inflation_exponent: float,
+        covariance_reference_m: float,
         covariance_floor_m: float,
         covariance_floor_deg: float,
         max_correction_m: float | None,
@@ -61,6 +68,8 @@ class Verifier:
         self.registration = registration
         self.acceptance = acceptance
         self.covariance_inflation = covariance_inflation
+        self.covariance_inflation_exponent = covariance_inflation_exponent
+        self.covariance_reference_m = covariance_reference_m
         self.floor = np.diag([np.radians(covariance_floor_deg) ** 2] * 3 + [covariance_floor_m ** 2] * 3)
         self.max_correction_m = max_correction_m
         self.max_correction_deg = max_correction_deg
@@ -83,11 +92,16 @@ class Verifier:
                 self._cache.popitem(last=False)
         return cloud
 
+    def inflation(self, C: np.ndarray) -> float:
+        """The factor a registration covariance C (6,6, rotation first) is inflated by (see the class)."""
+        return inflation_factor(C, self.covariance_inflation, self.covariance_inflation_exponent,
+                                self.covariance_reference_m)
+
     def covariance(self, out: RegistrationOutput) -> np.ndarray | None:
         """(6,6) covariance of the loop, rotation (rad) first then translation (m): the inflated
         `registration_covariance` plus the floor. None where the registration gives none."""
         C = registration_covariance(out)
-        return None if C is None else self.covariance_inflation * C + self.floor
+        return None if C is None else self.inflation(C) * C + self.floor
 
     def information(self, out: RegistrationOutput) -> np.ndarray:
         """(6,6) information, rotation first: the inverse of `covariance` (zeros where there is none)."""
@@ -173,6 +187,20 @@ class Verifier:
                    "translation_ratio": translation_conditioning(out.H),
                    "registration_covariance": registration_covariance(out)},
         )
+
+
+def translation_sigma(C: np.ndarray) -> float:
+    """sqrt(trace / 3) of the translation block of a (6,6) covariance (rotation first): its RMS
+    sigma per translation axis (m)."""
+    return float(np.sqrt(max(np.trace(np.asarray(C, dtype=float)[3:, 3:]) / 3.0, 0.0)))
+
+
+def inflation_factor(C: np.ndarray, k: float, exponent: float, reference_m: float) -> float:
+    """k * (translation_sigma(C) / reference_m) ** exponent: the loop covariance's inflation of a
+    registration covariance C (`Verifier.covariance`; slam.bench.nees fits k and the exponent)."""
+    if exponent == 0:
+        return float(k)
+    return float(k * (translation_sigma(C) / reference_m) ** exponent)
 
 
 def translation_conditioning(H: np.ndarray) -> float:

@@ -23,10 +23,13 @@ For a run made before the checks and the graph shared one matrix (its config has
 `consistency.loop_sigma_m`), `gate` is the mean NEES with the checks' matrix (ICP's covariance
 plus that floor).
 
---fit WORLDS: the `verification.covariance_inflation` k that makes the mean NEES of those worlds'
-loops 6, with the run's floor kept. Each loop's registration covariance (`verifier.
-registration_covariance`) comes back from loops.csv as (I^-1 - floor) / k_run, so the fit needs
-runs made with the metric covariance (config keys covariance_inflation, covariance_floor_*).
+--fit WORLDS: the loop covariance model on those worlds' loops, with the run's floor kept: the
+single `verification.covariance_inflation` k that makes their mean NEES 6, and the model the
+verifier uses, k (s / covariance_reference_m)^b with s the registration covariance's translation
+sigma (`verifier.inflation_factor`): b of the greatest Gaussian likelihood, then k for mean NEES 6
+(`fit_inflation_model`). Each loop's registration covariance (`verifier.registration_covariance`)
+comes back from loops.csv by undoing the run's inflation (`unscale`), so the fit needs runs made
+with the metric covariance (config keys covariance_inflation, covariance_floor_*).
 Worlds not in --fit are the check worlds: fit on some, check on the others.
 
 --quick: the first two worlds, their first 1000 scans (most of their revisits).
@@ -139,26 +142,71 @@ def summarize(loops: list[LoopError]) -> dict:
 
 
 def registration_covariances(results: Path, loops: list[LoopError]) -> list[np.ndarray]:
-    """Each loop's registration covariance, recovered as (Sigma - floor) / k of the run's config."""
+    """Each loop's registration covariance C, recovered from Sigma = inflation(C) C + floor with the
+    run's config (`verifier.inflation_factor`; a run without the exponent had one inflation)."""
     ver = run_config(results).get("verification", {})
     if "covariance_inflation" not in ver:
         raise SystemExit(f"{results}: not a run with the metric loop covariance (no verification.covariance_inflation)")
     floor = np.diag([np.radians(ver["covariance_floor_deg"]) ** 2] * 3 + [ver["covariance_floor_m"] ** 2] * 3)
-    return [(lp.covariance - floor) / ver["covariance_inflation"] for lp in loops]
+    k, b = ver["covariance_inflation"], ver.get("covariance_inflation_exponent", 0.0)
+    ref = ver.get("covariance_reference_m", 1.0)
+    return [unscale(lp.covariance - floor, k, b, ref) for lp in loops]
 
 
-def fit_inflation(errors: list[np.ndarray], unit: list[np.ndarray], floor: np.ndarray, target: float = 6.0) -> float:
-    """k with mean over loops of e^T (k C + floor)^-1 e = target (C a loop's registration
-    covariance); the mean falls as k grows, so bisect on log k."""
+def unscale(D: np.ndarray, k: float, exponent: float, reference_m: float) -> np.ndarray:
+    """C with inflation_factor(C, k, exponent, reference_m) C = D: the inflation depends on C's
+    translation sigma s only, and D's is s_D = sqrt(k (s / ref)^b) s, so s = (s_D^2 ref^b / k)^(1 / (2 + b))."""
+    from verification.verifier import inflation_factor, translation_sigma
+
+    if exponent == 0:
+        return D / k
+    s = (translation_sigma(D) ** 2 * reference_m ** exponent / k) ** (1.0 / (2.0 + exponent))
+    return D / inflation_factor(np.diag([0, 0, 0, s * s, s * s, s * s]), k, exponent, reference_m)
+
+
+def fit_inflation(errors: list[np.ndarray], unit: list[np.ndarray], floor: np.ndarray, target: float = 6.0,
+                  exponent: float = 0.0, reference_m: float = 1.0) -> float:
+    """k with mean over loops of e^T (inflation_factor(C, k, exponent, reference_m) C + floor)^-1 e
+    = target (C a loop's registration covariance); the mean falls as k grows, so bisect on log k."""
+    from verification.verifier import inflation_factor
+
+    shape = [inflation_factor(C, 1.0, exponent, reference_m) * C for C in unit]
+
     def mean_nees(k):
-        return np.mean([e @ np.linalg.solve(k * C + floor, e) for e, C in zip(errors, unit)])
-    lo, hi = 1e-3, 1e9
+        return np.mean([e @ np.linalg.solve(k * C + floor, e) for e, C in zip(errors, shape)])
+    lo, hi = 1e-3, 1e12
     if mean_nees(hi) > target:
         return hi
     for _ in range(200):
         mid = np.sqrt(lo * hi)
         lo, hi = (mid, hi) if mean_nees(mid) > target else (lo, mid)
     return float(np.sqrt(lo * hi))
+
+
+def fit_inflation_model(errors: list[np.ndarray], unit: list[np.ndarray], floor: np.ndarray,
+                        reference_m: float, target: float = 6.0) -> tuple[float, float]:
+    """(k, exponent) of `verifier.inflation_factor`: the exponent of the greatest Gaussian
+    likelihood of the errors (sum of e^T Sigma^-1 e + log det Sigma, Sigma = inflation C + floor,
+    k free), then k with the mean NEES `target` at that exponent (as `fit_inflation`)."""
+    from scipy.optimize import minimize
+
+    from verification.verifier import translation_sigma
+
+    log_s = np.log([translation_sigma(C) / reference_m for C in unit])
+
+    def nll(p):
+        log_k, b = p
+        total = 0.0
+        for e, C, ls in zip(errors, unit, log_s):
+            S = np.exp(log_k + b * ls) * C + floor
+            total += e @ np.linalg.solve(S, e) + np.linalg.slogdet(S)[1]
+        return total
+
+    k0 = fit_inflation(errors, unit, floor, target)
+    b = float(minimize(nll, [np.log(k0), 0.0], method="Nelder-Mead",
+                       options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 4000}).x[1])
+    b = max(b, 0.0)
+    return fit_inflation(errors, unit, floor, target, b, reference_m), b
 
 
 def world_path(spec: str, worlds_dir: Path) -> tuple[str, Path, tuple[str, int] | None]:
@@ -314,11 +362,15 @@ def main(argv=None) -> None:
             unit += registration_covariances(results, loops)
         k = fit_inflation(errors, unit, floor)
         k_bare = float(np.mean([e @ np.linalg.solve(C, e) for e, C in zip(errors, unit)]) / 6)
-        print(f"fit on {', '.join(sorted(fit))} ({len(errors)} loops): covariance_inflation {k:.4g} with the floor "
-              f"{ver.covariance_floor_m:g} m / {ver.covariance_floor_deg:g} deg ({k_bare:.4g} without a floor)")
-        report["fit"] = {"worlds": sorted(fit), "loops": len(errors), "covariance_inflation": k,
-                         "without_floor": k_bare, "floor_m": ver.covariance_floor_m,
-                         "floor_deg": ver.covariance_floor_deg}
+        k_model, b = fit_inflation_model(errors, unit, floor, ver.covariance_reference_m)
+        print(f"fit on {', '.join(sorted(fit))} ({len(errors)} loops): one inflation: covariance_inflation {k:.4g} "
+              f"with the floor {ver.covariance_floor_m:g} m / {ver.covariance_floor_deg:g} deg ({k_bare:.4g} without "
+              f"a floor); growing with the registration's sigma s: covariance_inflation {k_model:.4g}, "
+              f"covariance_inflation_exponent {b:.3g} (s / {ver.covariance_reference_m:g} m)")
+        report["fit"] = {"worlds": sorted(fit), "loops": len(errors), "covariance_inflation_single": k,
+                         "without_floor": k_bare, "covariance_inflation": k_model,
+                         "covariance_inflation_exponent": b, "covariance_reference_m": ver.covariance_reference_m,
+                         "floor_m": ver.covariance_floor_m, "floor_deg": ver.covariance_floor_deg}
     report["odometry"] = odometry_report(jobs, fit)
     if args.output:
         args.output.write_text(json.dumps(report, indent=2, default=float))
