@@ -191,7 +191,7 @@ class PseMatchConfig(Section):
 
 
 class PseMatchScConfig(Section):
-    sc_weight: float = Field(0.5, ge=0, le=1, description="pse-match-sc: Scan Context's share of the re-ranking "
+    sc_weight: float = Field(0.8, ge=0, le=1, description="pse-match-sc: Scan Context's share of the re-ranking "
                              "distance (each part divided by its descriptor's own threshold); the two descriptors "
                              "take their pse_match and scan_context sections")
 

@@ -203,8 +203,9 @@ def test_train_tiny_writes_resumable_weights(tmp_path):
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped PSE-Match weights (pse-slam train)")
 def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_distances(place_maps):
-    """pse-match-sc: joint key of the two unit keys; distance = mean of the two distances over
-    their thresholds (so it lies between them); a turned map stays near itself."""
+    """pse-match-sc: joint key of the two unit keys; distance = the two distances over their
+    thresholds, weighed (1 - sc_weight) and sc_weight (so it lies between them); a turned map
+    stays near itself."""
     a, a2, b = place_maps
     fused, pse, sc = get_descriptor("pse-match-sc"), get_descriptor("pse-match"), get_descriptor("scan-context")
     da, db = fused.describe(a), fused.describe(b)
@@ -212,8 +213,12 @@ def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_d
     assert np.linalg.norm(da.key[:n]) == pytest.approx(1.0, abs=1e-5)
     assert np.linalg.norm(da.key[n:]) == pytest.approx(1.0, abs=1e-5)
     d_pse, d_sc = pse.distance(pse.describe(a), pse.describe(b))[0], sc.distance(sc.describe(a), sc.describe(b))[0]
-    expect = 0.5 * d_pse / pse.default_max_distance + 0.5 * d_sc / sc.default_max_distance
+    w = fused.sc_weight
+    expect = (1 - w) * d_pse / pse.default_max_distance + w * d_sc / sc.default_max_distance
     assert fused.distance(da, db)[0] == pytest.approx(expect, rel=1e-5)
+    even = get_descriptor("pse-match-sc", sc_weight=0.5)
+    assert even.distance(even.describe(a), even.describe(b))[0] == pytest.approx(
+        0.5 * d_pse / pse.default_max_distance + 0.5 * d_sc / sc.default_max_distance, rel=1e-5)
     assert fused.distance(fused.describe(a2), da)[0] < fused.distance(da, db)[0]
     T = geometry.make(geometry.rot_z(np.radians(140.0)), np.zeros(3))
     turned = LocalMap(geometry.transform_points(T, a.points.astype(np.float64)).astype(np.float32), a.labels)

@@ -3,9 +3,10 @@ geometric one helps decide.
 
 Retrieval searches a joint key: PSE-Match's key and Scan Context's ring key, each scaled to unit
 length and concatenated, so a place either of them finds near comes up among the candidates.
-`distance` re-ranks them by the mean of the two distances, each divided by its own descriptor's
-loop threshold (so 1.0 is "at both thresholds", and a match good for one and poor for the other
-lands between). Yaw: PSE-Match's azimuth-profile estimate, Scan Context's column shift when
+`distance` re-ranks them by a weighted mean of the two distances, each divided by its own
+descriptor's loop threshold (so 1.0 is "at both thresholds", and a match good for one and poor for
+the other lands between); Scan Context's share `sc_weight` was chosen on the keyframe maps of a
+SLAM run (`python -m slam.bench.fusion`; the figures: docs/results.md). Yaw: PSE-Match's azimuth-profile estimate, Scan Context's column shift when
 PSE-Match has none. Both stay invariant to the sensor's heading.
 """
 from __future__ import annotations
@@ -29,7 +30,7 @@ class PseMatchScanContext:
     name = "pse-match-sc"
     default_max_distance = 1.0  # both parts divided by their own thresholds
 
-    def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.5):
+    def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.8):
         if not 0.0 <= sc_weight <= 1.0:
             from slam.errors import ConfigError
 

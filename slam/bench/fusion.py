@@ -1,0 +1,114 @@
+"""pse-match-sc's Scan Context share, chosen on the keyframe maps a SLAM run built.
+
+    python -m slam.bench.fusion RESULTS SESSION [--weights 0,0.5,0.8,1] [--split]
+
+RESULTS is the folder of `pse-slam run ... --descriptor pse-match-sc` (its config.yaml,
+retrieval.csv and ground_truth_kitti.txt), SESSION the session the same run saved
+(`--save-session`), whose descriptions.npz holds each keyframe's PSE-Match and Scan Context parts
+as the run described them (no map is described again). For every query of retrieval.csv, every
+keyframe eligible then is scored with the fused distance at each Scan Context share w
+((1 - w) PSE-Match / its threshold + w Scan Context / its threshold) and the nearest is the top-1,
+so w = 0 is PSE-Match alone and w = 1 Scan Context alone on the same maps. Printed per w: the
+retrieval F1max of metrics.json's protocol (slam.evaluation.loops) and the share of queries with a
+true revisit whose top-1 is one (within TRUE_RADIUS_M); `--split` also splits that share by the
+revisit's direction (same: within 45 deg, reverse: over 135 deg). The search is exhaustive, not the
+run's key search and re-ranking of `loop_closure.num_candidates`, so figures are a little off the
+run's own F1max.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from slam.evaluation.loops import TRUE_RADIUS_M, LoopPR, QueryRecord, has_eligible_positive, loop_precision_recall
+
+
+def part_distances(fused, descriptions: list, queries: list[tuple[int, np.ndarray]]) -> tuple[dict, dict]:
+    """({query: (E,) PSE-Match distances / its threshold}, {query: (E,) Scan Context's likewise}) of
+    each query keyframe against its eligible keyframes, from fused (a PseMatchScanContext) descriptions."""
+    parts = [fused._parts(d) for d in descriptions]
+    pse, sc = {}, {}
+    for q, eligible in queries:
+        pse[q] = np.array([fused.pse.distance(parts[q][0], parts[m][0])[0] for m in eligible]) / fused.pse.default_max_distance
+        sc[q] = np.array([fused.sc.distance(parts[q][1], parts[m][1])[0] for m in eligible]) / fused.sc.default_max_distance
+    return pse, sc
+
+
+def fused_retrieval(pse: dict, sc: dict, queries: list[tuple[int, np.ndarray]], scans: np.ndarray,
+                    gt: np.ndarray, w: float) -> tuple[LoopPR, list[tuple[int, int]]]:
+    """(precision/recall of the top-1s, [(query keyframe, top-1 keyframe)]) at Scan Context share w;
+    scans (K,) the keyframes' scan indices, gt the per-scan ground-truth poses (N,4,4)."""
+    records, pairs = [], []
+    for q, eligible in queries:
+        d = (1.0 - w) * pse[q] + w * sc[q]
+        j = int(np.argmin(d))
+        records.append(QueryRecord(int(scans[q]), int(scans[eligible[j]]), float(d[j]),
+                                   has_eligible_positive(int(scans[q]), scans[eligible], gt)))
+        pairs.append((q, int(eligible[j])))
+    return loop_precision_recall(records, gt), pairs
+
+
+def revisit_direction(gt_q: np.ndarray, gt_eligible: np.ndarray) -> str | None:
+    """'same', 'turned' or 'reverse': the heading of the nearest eligible pose (E,4,4) against the
+    query's (4,4); None when none lies within TRUE_RADIUS_M."""
+    dist = np.linalg.norm(gt_eligible[:, :3, 3] - gt_q[:3, 3], axis=1)
+    if not len(dist) or dist.min() >= TRUE_RADIUS_M:
+        return None
+    R = gt_q[:3, :3].T @ gt_eligible[int(np.argmin(dist)), :3, :3]
+    yaw = abs(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+    return "same" if yaw < 45 else ("reverse" if yaw > 135 else "turned")
+
+
+def main(argv: list[str] | None = None) -> None:
+    from loopclosure.descriptors.base import get_descriptor
+    from slam.config import load_config
+    from slam.datasets.poses_io import read_kitti_poses
+    from slam.errors import ConfigError, DataError
+    from slam.loop_closer import descriptor_params
+    from slam.session import load_session
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("results", type=Path, help="results folder of a pse-match-sc run")
+    p.add_argument("session", type=Path, help="the session that run saved (--save-session)")
+    p.add_argument("--weights", default="0,0.25,0.5,0.6,0.7,0.8,0.9,1", help="Scan Context shares to score")
+    p.add_argument("--split", action="store_true", help="top-1 right per revisit direction as well")
+    args = p.parse_args(argv)
+    session = load_session(args.session)
+    config = load_config(args.results / "config.yaml")
+    if config.loop_closure.descriptor != "pse-match-sc" or session.descriptor != "pse-match-sc":
+        raise ConfigError(f"{args.results}: the run and its session must use pse-match-sc, got "
+                          f"{config.loop_closure.descriptor} / {session.descriptor}")
+    retrieval = args.results / "retrieval.csv"
+    if not retrieval.is_file():
+        raise DataError(retrieval, "missing: the results folder of a finished run has it")
+    gt = read_kitti_poses(args.results / "ground_truth_kitti.txt")
+    fused = get_descriptor("pse-match-sc", **descriptor_params(config.loop_closure))
+    scans = np.array([k.scan for k in session.keyframes])
+    of_scan = {int(s): i for i, s in enumerate(scans)}
+    queries = []
+    with retrieval.open() as f:
+        for row in csv.DictReader(f):
+            eligible = np.flatnonzero(scans <= int(row["eligible_upto_scan"]))
+            if len(eligible) and int(row["query"]) in of_scan:
+                queries.append((of_scan[int(row["query"])], eligible))
+    pse, sc = part_distances(fused, session.descriptions, queries)
+    direction = {q: revisit_direction(gt[scans[q]], gt[scans[e]]) for q, e in queries}
+    print(f"{args.results}: {len(queries)} queries, {sum(d is not None for d in direction.values())} with a true revisit")
+    for w in (float(x) for x in args.weights.split(",")):
+        pr, pairs = fused_retrieval(pse, sc, queries, scans, gt, w)
+        right = {q: np.linalg.norm(gt[scans[m], :3, 3] - gt[scans[q], :3, 3]) < TRUE_RADIUS_M for q, m in pairs}
+        line = (f"sc share {w:.2f}: F1max {pr.f1_max:.3f} (P {pr.precision_at_f1_max:.2f}, R {pr.recall_at_f1_max:.2f}), "
+                f"top-1 right {np.mean([right[q] for q in right if direction[q]]):.3f}")
+        if args.split:
+            for kind in ("same", "turned", "reverse"):
+                hits = [right[q] for q in right if direction[q] == kind]
+                if hits:
+                    line += f", {kind} {np.mean(hits):.2f} of {len(hits)}"
+        print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()
