@@ -234,6 +234,11 @@ class Trainer:
         if resume and self.load_checkpoint() and self.rank == 0:
             print(f"resuming {self.checkpoint_path} after epoch {self.epoch}")
         sizes = np.array([len(m.anchors) for m in self.miners], dtype=float)
+        if not sizes.any():
+            from slam.errors import ConfigError
+
+            raise ConfigError("no training map has a positive: a drive (--sequence) needs revisits at least "
+                              f"min_travel_gap_m ({self.cfg.min_travel_gap_m:g} m) of travel apart")
         weights = sizes / sizes.sum()
         steps = self.steps_per_rank
         if self.epoch == 0 and not self.history and self.init_weights is not None and self.val_set is not None \
