@@ -392,15 +392,9 @@ class PoseGraph:
         # Buffers must be cleared after every update or iSAM2 re-adds the same factors.
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
-        released = bool(self._pending_loops)
         self._pending_loops, self._remove = [], []
         if self._loops_since_update and self._turned() > RELINEARIZE_NOW_RAD:
             self._relinearize()
-        elif released:
-            # Relinearize what the held loops moved in this update, the one that is slow already,
-            # not on the next RELINEARIZE_SKIP-th (a second slow keyframe, on a long map the
-            # slowest: every keyframe a loop moved past the threshold).
-            self._isam.update(force_relinearize=True)
         self._loops_since_update = 0
 
     def _turned(self) -> float:
