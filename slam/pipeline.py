@@ -103,9 +103,7 @@ class SlamPipeline:
             self._worker.close()
 
     def _new_graph(self, anchor_first: bool) -> PoseGraph:
-        pg = self.config.pose_graph
-        return PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
-                         anchor_first=anchor_first, loop_every=pg.loop_every_keyframes)
+        return PoseGraph.from_config(self.config.pose_graph, anchor_first=anchor_first)
 
     def _sweep_times(self, frame: Frame) -> np.ndarray | None:
         return sweep_times(frame, self.azimuth_times)

@@ -139,6 +139,12 @@ class PoseGraph:
         self.num_loops = 0
         self.dropped_loops: dict[int, str] = {}
 
+    @classmethod
+    def from_config(cls, pg, anchor_first: bool = True) -> PoseGraph:
+        """The graph a PoseGraphConfig `pg` describes (kernel, iterations, loop batching)."""
+        return cls(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
+                   anchor_first=anchor_first, loop_every=pg.loop_every_keyframes)
+
     def __len__(self) -> int:
         return self._num_variables
 
@@ -270,12 +276,15 @@ class PoseGraph:
             i, j = self._odometry[position][:2]
             yield (j if i == key else i), position
 
-    def around(self, keys, hops: int) -> set[int]:
-        """The keyframes at most `hops` odometry edges from any of `keys` (them included)."""
-        seen, frontier = set(keys), set(keys)
-        for _ in range(hops):
-            frontier = {n for k in frontier for n, _ in self._neighbours(k) if n not in seen}
+    def around(self, keys, hops: int | None = None, within: set[int] | None = None) -> set[int]:
+        """The keyframes at most `hops` odometry edges from any of `keys` (them included; None: any
+        number), going only through keyframes `within` (None: all)."""
+        seen, frontier, step = set(keys), set(keys), 0
+        while frontier and (hops is None or step < hops):
+            frontier = {n for k in frontier for n, _ in self._neighbours(k)
+                        if n not in seen and (within is None or n in within)}
             seen |= frontier
+            step += 1
         return seen
 
     def gnc_weights(self, loops: list[tuple[int, int, np.ndarray, np.ndarray]], probability: float,
@@ -326,10 +335,7 @@ class PoseGraph:
             factors.add(gtsam.BetweenFactorPose3(i, j, measured, gtsam.noiseModel.Gaussian.Information(information)))
         stretches, left = [], set(keys)
         while left:
-            stretch, frontier = set(), {min(left)}
-            while frontier:
-                stretch |= frontier
-                frontier = {n for k in frontier for n, _ in self._neighbours(k) if n in left and n not in stretch}
+            stretch = self.around({min(left)}, within=left)
             left -= stretch
             stretches.append(sorted(stretch))
         anchor = stretches[0][len(stretches[0]) // 2]

@@ -56,10 +56,15 @@ class PseMatchScanContext:
         return (Description(d.vector[:dim], d.vector[:dim], profiles),
                 Description(d.vector[dim:], d.vector[dim:], matrix))
 
-    def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
+    def part_distances(self, query: Description, match: Description) -> tuple[float, float, float | None]:
+        """(PSE-Match's distance, Scan Context's, each divided by its descriptor's threshold; the yaw)."""
         (qp, qs), (mp, ms) = self._parts(query), self._parts(match)
         d_pse, yaw_pse = self.pse.distance(qp, mp)
         d_sc, yaw_sc = self.sc.distance(qs, ms)
+        return (d_pse / self.pse.default_max_distance, d_sc / self.sc.default_max_distance,
+                yaw_pse if yaw_pse is not None else yaw_sc)
+
+    def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
+        d_pse, d_sc, yaw = self.part_distances(query, match)
         w = self.sc_weight
-        d = (1 - w) * d_pse / self.pse.default_max_distance + w * d_sc / self.sc.default_max_distance
-        return float(d), yaw_pse if yaw_pse is not None else yaw_sc
+        return float((1 - w) * d_pse + w * d_sc), yaw

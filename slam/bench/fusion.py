@@ -28,12 +28,11 @@ from slam.evaluation.loops import TRUE_RADIUS_M, LoopPR, QueryRecord, has_eligib
 
 def part_distances(fused, descriptions: list, queries: list[tuple[int, np.ndarray]]) -> tuple[dict, dict]:
     """({query: (E,) PSE-Match distances / its threshold}, {query: (E,) Scan Context's likewise}) of
-    each query keyframe against its eligible keyframes, from fused (a PseMatchScanContext) descriptions."""
-    parts = [fused._parts(d) for d in descriptions]
+    each query keyframe against its eligible keyframes (`PseMatchScanContext.part_distances`)."""
     pse, sc = {}, {}
     for q, eligible in queries:
-        pse[q] = np.array([fused.pse.distance(parts[q][0], parts[m][0])[0] for m in eligible]) / fused.pse.default_max_distance
-        sc[q] = np.array([fused.sc.distance(parts[q][1], parts[m][1])[0] for m in eligible]) / fused.sc.default_max_distance
+        parts = np.array([fused.part_distances(descriptions[q], descriptions[m])[:2] for m in eligible]).reshape(-1, 2)
+        pse[q], sc[q] = parts[:, 0], parts[:, 1]
     return pse, sc
 
 

@@ -43,11 +43,14 @@ GRID_LOOP = (0.2, 1.0)
 
 
 def sqrt_model(rot_deg, trans_m):
-    """Edge information of a random walk: sigmas rot_deg (deg) and trans_m (m) per sqrt(m) travelled."""
-    def information(T):
-        s = np.sqrt(max(np.linalg.norm(T[:3, 3]), 0.1))
-        return np.diag(np.r_[[np.radians(rot_deg) * s] * 3, [trans_m * s] * 3] ** -2.0)
-    return information
+    """Edge information of a random walk: sigmas rot_deg (deg) and trans_m (m) per sqrt(m) travelled
+    (at least 0.1 m): the pipeline's drift model (`slam.pose_graph.drift_information`) at these rates."""
+    from slam.config import ExternalOdometryConfig
+    from slam.pose_graph import drift_information
+
+    ext = ExternalOdometryConfig(drift_rot_deg_per_sqrt_m=rot_deg, drift_trans_m_per_sqrt_m=trans_m,
+                                 drift_min_distance_m=0.1)
+    return lambda T: drift_information(ext, T)
 
 
 def solve(gt, odo, nodes, loops, information, loop_m, loop_deg):
@@ -92,15 +95,21 @@ def revisit_loops(gt, nodes, radius: float) -> list[tuple[int, int]]:
     return [(k, m) for k, (m, _) in best.items()]
 
 
-def pipeline_bound(gt_cam, odo_cam, tr, config, radius: float = 4.0) -> tuple[float, float]:
-    """(ATE of the odometry, bound) in m, over the keyframes the SLAM run would take: the graph
-    `--pipeline` builds (poses (N,4,4) in KITTI's camera frame, tr Velodyne -> camera, config a
-    SlamConfig) with a perfect loop at every revisit, solved with each of LOOP_SIGMAS; the least."""
-    from slam.pose_graph import external_edge_information
-
+def pipeline_graph(gt_cam, odo_cam, tr, config) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(truth, odometry) (N,4,4) in the LiDAR frame and the keyframes the SLAM run would take
+    (config a SlamConfig) from poses in KITTI's camera frame (tr Velodyne -> camera)."""
     n = min(len(gt_cam), len(odo_cam))
     gt, odo = geometry.change_frame(gt_cam[:n], tr), geometry.change_frame(odo_cam[:n], tr)
-    nodes = select_keyframes(odo, config.keyframes.distance_m, config.keyframes.angle_deg)
+    return gt, odo, select_keyframes(odo, config.keyframes.distance_m, config.keyframes.angle_deg)
+
+
+def pipeline_bound(gt_cam, odo_cam, tr, config, radius: float = 4.0) -> tuple[float, float]:
+    """(ATE of the odometry, bound) in m, over the keyframes the SLAM run would take: the graph
+    `--pipeline` builds (`pipeline_graph`) with a perfect loop at every revisit, solved with each
+    of LOOP_SIGMAS; the least."""
+    from slam.pose_graph import external_edge_information
+
+    gt, odo, nodes = pipeline_graph(gt_cam, odo_cam, tr, config)
     loops = revisit_loops(gt, nodes, radius)
     base = ate(gt[nodes], odo[nodes]).trans.rmse
     return base, min(solve(gt, odo, nodes, loops, lambda T: external_edge_information(config, T)[0], lm, ld)
@@ -133,9 +142,7 @@ def main() -> None:
             from slam.simulation.along import read_tr
 
             config = load_config(args.config)
-            tr = read_tr(KITTI_POSES / "calib_Tr_velo_to_cam.txt", seq)
-            gt, odo = geometry.change_frame(gt, tr), geometry.change_frame(odo, tr)
-            nodes = select_keyframes(odo, config.keyframes.distance_m, config.keyframes.angle_deg)
+            gt, odo, nodes = pipeline_graph(gt, odo, read_tr(KITTI_POSES / "calib_Tr_velo_to_cam.txt", seq), config)
             runs = [(f"pipeline ({external_edge_information(config, np.eye(4))[1]})",
                      lambda T: external_edge_information(config, T)[0], lm, ld) for lm, ld in LOOP_SIGMAS]
             runs += [("fixed pose_graph.odom_*", lambda T: odometry_information(config.pose_graph, T), lm, ld)

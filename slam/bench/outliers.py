@@ -72,8 +72,7 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
                                                      "inject_kind": kind})
     consistency = LoopConsistency(cons_cfg)
     pg = config.pose_graph
-    graph = PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
-                       loop_every=pg.loop_every_keyframes)
+    graph = PoseGraph.from_config(pg)
     selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
     keyframes: list[Keyframe] = []
     by_scan: dict[int, int] = {}

@@ -183,10 +183,8 @@ class _Backend:
     when due; 0 where a part did not run)."""
 
     def __init__(self, kind: str, config: SlamConfig, first_pose: np.ndarray):
-        pg = config.pose_graph
         self.first_pose = first_pose
-        self.graph = PoseGraph(pg.robust_kernel, pg.kernel_width, extra_iterations=pg.extra_iterations,
-                                loop_every=pg.loop_every_keyframes)
+        self.graph = PoseGraph.from_config(config.pose_graph)
         self.checks = LoopConsistency(config.consistency) if kind == "checks" else None
         self.seconds: dict[str, list[float]] = {"update": [], "offer": [], "optimize": [], "group_check": []}
         self.group_ran: list[bool] = []

@@ -92,15 +92,15 @@ def train(out: Path = typer.Option(Path("runs/pse_match"), "--out", "-o", help="
         sets = sets[:2]
     if not sets:
         raise ConfigError("nothing to train on: give --worlds or --sequence")
-    val_set, val_text = None, "nothing"
+    val_set, val_text, val_segmenter = None, "nothing", segmenters.split(",")[0].strip()
     if val_sequence is not None:
-        val_set = sequence_place_set(val_sequence, segmenters.split(",")[0].strip(), net.grid, net.max_range,
-                                     net.zoom, min_travel_gap_m=cfg.min_travel_gap_m, progress=report)
+        val_set = sequence_place_set(val_sequence, val_segmenter, net.grid, net.max_range, net.zoom,
+                                     min_travel_gap_m=cfg.min_travel_gap_m, progress=report)
         val_text = f"the drive {val_sequence}"
     elif val is not None:
         val_text = f"{val[0]} world {val[1]}"
         val_set = place_set(world_cache(cache, val[1], world_recipe(base, val[0], False), report),
-                            segmenters.split(",")[0].strip(), net.grid, net.max_range, net.zoom, report)
+                            val_segmenter, net.grid, net.max_range, net.zoom, report)
     typer.echo(f"training on {len(sets)} place sets ({sum(len(s) for s in sets)} maps), "
                f"validating on {val_text}")
     trainer = Trainer(cfg, sets, val_set, out, init_weights=init, progress=progress)
