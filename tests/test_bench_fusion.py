@@ -36,3 +36,22 @@ def test_revisit_direction_reads_the_heading_of_the_nearest_eligible_pose():
     assert revisit_direction(gt[3], gt[:2]) == "same"
     assert revisit_direction(gt[4], gt[:2]) == "turned"
     assert revisit_direction(_poses([(20, 0, 0)])[0], gt[:2]) is None  # nothing within TRUE_RADIUS_M
+
+
+def test_candidates_come_from_the_key_and_only_they_are_re_ranked():
+    """Three eligible keyframes; by the key, keyframe 2 is far from the query. With one candidate
+    per query the fused distance may only pick among the key's nearest (keyframe 1, although
+    keyframe 2 has the lower fused distance); exhaustive (None) takes keyframe 2."""
+    from slam.bench.fusion import key_candidates
+
+    gt = _poses([(0, 0, 0), (50, 0, 0), (0.5, 0, 0), (1.0, 0, 0)])
+    scans = np.arange(4)
+    queries = [(3, np.array([0, 1, 2]))]
+    keys = np.array([[5.0, 0], [0.1, 0], [9.0, 0], [0.0, 0]])
+    cands = key_candidates(keys, queries, 1)
+    assert cands[3].tolist() == [1]
+    pse, sc = {3: np.array([0.9, 0.6, 0.1])}, {3: np.array([0.9, 0.6, 0.1])}
+    _, pairs = fused_retrieval(pse, sc, queries, scans, gt, 0.5, cands)
+    assert pairs == [(3, 1)]
+    _, pairs = fused_retrieval(pse, sc, queries, scans, gt, 0.5, key_candidates(keys, queries, None))
+    assert pairs == [(3, 2)]

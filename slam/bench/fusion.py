@@ -1,19 +1,24 @@
-"""pse-match-sc's Scan Context share, chosen on the keyframe maps a SLAM run built.
+"""pse-match-sc's retrieval key and Scan Context share, chosen on the keyframe maps a SLAM run built.
 
-    python -m slam.bench.fusion RESULTS SESSION [--weights 0,0.5,0.8,1] [--split]
+    python -m slam.bench.fusion RESULTS SESSION [--calib CALIB] [--weights 0,0.5,0.8,1]
+                                [--keys scan-context,joint,exhaustive] [--split]
 
 RESULTS is the folder of `pse-slam run ... --descriptor pse-match-sc` (its config.yaml,
 retrieval.csv and ground_truth_kitti.txt), SESSION the session the same run saved
 (`--save-session`), whose descriptions.npz holds each keyframe's PSE-Match and Scan Context parts
-as the run described them (no map is described again). For every query of retrieval.csv, every
-keyframe eligible then is scored with the fused distance at each Scan Context share w
-((1 - w) PSE-Match / its threshold + w Scan Context / its threshold) and the nearest is the top-1,
-so w = 0 is PSE-Match alone and w = 1 Scan Context alone on the same maps. Printed per w: the
-retrieval F1max of metrics.json's protocol (slam.evaluation.loops) and the share of queries with a
-true revisit whose top-1 is one (within TRUE_RADIUS_M); `--split` also splits that share by the
-revisit's direction (same: within 45 deg, reverse: over 135 deg). The search is exhaustive, not the
-run's key search and re-ranking of `loop_closure.num_candidates`, so figures are a little off the
-run's own F1max.
+as the run described them (no map is described again). For every query of retrieval.csv, the
+`loop_closure.num_candidates` eligible keyframes nearest by each key (pse-match-sc's `key`:
+scan-context, joint; or every eligible keyframe: exhaustive) are re-ranked by the fused distance at
+each Scan Context share w ((1 - w) PSE-Match / its threshold + w Scan Context / its threshold) and
+the nearest is the top-1, as a run does: w = 0 is PSE-Match alone, w = 1 with the scan-context key
+is Scan Context alone, its own search, on the same maps. Printed per key and w: the retrieval F1max
+of metrics.json's protocol (slam.evaluation.loops) and the share of queries with a true revisit
+whose top-1 is one (within TRUE_RADIUS_M); `--split` also splits that share by the revisit's
+direction (same: within 45 deg, reverse: over 135 deg).
+
+Ground truth is measured between sensor positions, as the run's metrics.json does: ground_truth_kitti.txt
+is in the dataset's ground-truth frame (KITTI: the left camera), so pass the sequence's calib.txt
+(`--calib`) for KITTI data; without it the file's own frame is used (right for sensor-frame data).
 """
 from __future__ import annotations
 
@@ -36,15 +41,30 @@ def part_distances(fused, descriptions: list, queries: list[tuple[int, np.ndarra
     return pse, sc
 
 
+def key_candidates(keys: np.ndarray, queries: list[tuple[int, np.ndarray]], num: int | None) -> dict:
+    """{query: positions in its eligible array of the `num` keyframes nearest by keys (K, D)}, or
+    of all of them when num is None (exhaustive)."""
+    out = {}
+    for q, eligible in queries:
+        if num is None:
+            out[q] = np.arange(len(eligible))
+        else:
+            d = np.linalg.norm(keys[eligible] - keys[q], axis=1)
+            out[q] = np.argsort(d, kind="stable")[:num]
+    return out
+
+
 def fused_retrieval(pse: dict, sc: dict, queries: list[tuple[int, np.ndarray]], scans: np.ndarray,
-                    gt: np.ndarray, w: float) -> tuple[LoopPR, list[tuple[int, int]]]:
-    """(precision/recall of the top-1s, [(query keyframe, top-1 keyframe)]) at Scan Context share w;
-    scans (K,) the keyframes' scan indices, gt the per-scan ground-truth poses (N,4,4)."""
+                    gt: np.ndarray, w: float, candidates: dict | None = None) -> tuple[LoopPR, list[tuple[int, int]]]:
+    """(precision/recall of the top-1s, [(query keyframe, top-1 keyframe)]) at Scan Context share w
+    among each query's candidates (`key_candidates`; None: every eligible keyframe); scans (K,) the
+    keyframes' scan indices, gt the per-scan ground-truth sensor poses (N,4,4)."""
     records, pairs = [], []
     for q, eligible in queries:
-        d = (1.0 - w) * pse[q] + w * sc[q]
-        j = int(np.argmin(d))
-        records.append(QueryRecord(int(scans[q]), int(scans[eligible[j]]), float(d[j]),
+        c = np.arange(len(eligible)) if candidates is None else candidates[q]
+        d = (1.0 - w) * pse[q][c] + w * sc[q][c]
+        j = int(c[int(np.argmin(d))])
+        records.append(QueryRecord(int(scans[q]), int(scans[eligible[j]]), float(d.min()),
                                    has_eligible_positive(int(scans[q]), scans[eligible], gt)))
         pairs.append((q, int(eligible[j])))
     return loop_precision_recall(records, gt), pairs
@@ -63,6 +83,8 @@ def revisit_direction(gt_q: np.ndarray, gt_eligible: np.ndarray) -> str | None:
 
 def main(argv: list[str] | None = None) -> None:
     from loopclosure.descriptors.base import get_descriptor
+    from loopclosure.descriptors.fused import KEYS
+    from slam.datasets.kitti import read_calib_tr
     from slam.config import load_config
     from slam.datasets.poses_io import read_kitti_poses
     from slam.errors import ConfigError, DataError
@@ -72,7 +94,10 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("results", type=Path, help="results folder of a pse-match-sc run")
     p.add_argument("session", type=Path, help="the session that run saved (--save-session)")
+    p.add_argument("--calib", type=Path, help="KITTI calib.txt of the sequence: ground truth in the LiDAR frame")
     p.add_argument("--weights", default="0,0.25,0.5,0.6,0.7,0.8,0.9,1", help="Scan Context shares to score")
+    p.add_argument("--keys", default="scan-context,joint", help="retrieval keys to score (scan-context, joint, "
+                   "exhaustive: every eligible keyframe re-ranked)")
     p.add_argument("--split", action="store_true", help="top-1 right per revisit direction as well")
     args = p.parse_args(argv)
     session = load_session(args.session)
@@ -84,6 +109,13 @@ def main(argv: list[str] | None = None) -> None:
     if not retrieval.is_file():
         raise DataError(retrieval, "missing: the results folder of a finished run has it")
     gt = read_kitti_poses(args.results / "ground_truth_kitti.txt")
+    if args.calib is not None:
+        Tr = read_calib_tr(args.calib)  # LiDAR -> camera: the KITTI reader's to_gt_frame, undone
+        gt = np.linalg.inv(Tr) @ gt @ Tr
+    keys = [k.strip() for k in args.keys.split(",") if k.strip()]
+    bad = [k for k in keys if k not in (*KEYS, "exhaustive")]
+    if bad:
+        raise ConfigError(f"--keys: unknown {', '.join(bad)}; choose from {', '.join(KEYS)}, exhaustive")
     fused = get_descriptor("pse-match-sc", **descriptor_params(config.loop_closure))
     scans = np.array([k.scan for k in session.keyframes])
     of_scan = {int(s): i for i, s in enumerate(scans)}
@@ -96,18 +128,28 @@ def main(argv: list[str] | None = None) -> None:
     pse, sc = part_distances(fused, session.descriptions, queries)
     direction = {q: revisit_direction(gt[scans[q]], gt[scans[e]]) for q, e in queries}
     print(f"{args.results}: {len(queries)} queries, {sum(d is not None for d in direction.values())} with a true revisit")
-    for w in (float(x) for x in args.weights.split(",")):
-        pr, pairs = fused_retrieval(pse, sc, queries, scans, gt, w)
-        right = {q: np.linalg.norm(gt[scans[m], :3, 3] - gt[scans[q], :3, 3]) < TRUE_RADIUS_M for q, m in pairs}
-        line = (f"sc share {w:.2f}: F1max {pr.f1_max:.3f} (P {pr.precision_at_f1_max:.2f}, R {pr.recall_at_f1_max:.2f}), "
-                f"top-1 right {np.mean([right[q] for q in right if direction[q]]):.3f}")
-        if args.split:
-            for kind in ("same", "turned", "reverse"):
-                hits = [right[q] for q in right if direction[q] == kind]
-                if hits:
-                    line += f", {kind} {np.mean(hits):.2f} of {len(hits)}"
-        print(line, flush=True)
+    for key in keys:
+        candidates = None
+        if key != "exhaustive":
+            fused.key = key
+            index_keys = np.stack([fused.index_key(d) for d in session.descriptions])
+            candidates = key_candidates(index_keys, queries, config.loop_closure.num_candidates)
+        for w in (float(x) for x in args.weights.split(",")):
+            pr, pairs = fused_retrieval(pse, sc, queries, scans, gt, w, candidates)
+            print(f"{key} key, sc share {w:.2f}: " + _summary(pr, pairs, scans, gt, direction, args.split), flush=True)
 
+
+def _summary(pr: LoopPR, pairs: list[tuple[int, int]], scans: np.ndarray, gt: np.ndarray, direction: dict,
+             split: bool) -> str:
+    right = {q: np.linalg.norm(gt[scans[m], :3, 3] - gt[scans[q], :3, 3]) < TRUE_RADIUS_M for q, m in pairs}
+    line = (f"F1max {pr.f1_max:.3f} (P {pr.precision_at_f1_max:.2f}, R {pr.recall_at_f1_max:.2f}), "
+            f"top-1 right {np.mean([right[q] for q in right if direction[q]]):.3f}")
+    if split:
+        for kind in ("same", "turned", "reverse"):
+            hits = [right[q] for q in right if direction[q] == kind]
+            if hits:
+                line += f", {kind} {np.mean(hits):.2f} of {len(hits)}"
+    return line
 
 if __name__ == "__main__":
     main()
