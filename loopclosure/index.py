@@ -77,10 +77,16 @@ class DescriptorIndex:
     def __len__(self) -> int:
         return self._n
 
+    def _key(self, description: Description) -> np.ndarray:
+        """The key searched: the descriptor's `index_key` where it has one, else the description's key."""
+        index_key = getattr(self.descriptor, "index_key", None)
+        key = description.key if index_key is None else index_key(description)
+        return np.asarray(key, dtype=np.float32).ravel()
+
     def add(self, keyframe_id: int, stamp: float, description: Description, always_eligible: bool = False) -> None:
         """Insert one keyframe's description; stamp in seconds. always_eligible: every query may
         match it, whatever the exclusion window (a saved map's keyframes, added before the run's)."""
-        key = np.asarray(description.key, dtype=np.float32).ravel()
+        key = self._key(description)
         if self._n and key.size != self._keys.shape[1]:
             from slam.errors import ConfigError
 
@@ -168,7 +174,7 @@ class DescriptorIndex:
         mask = self.eligible(keyframe_id, stamp)
         if not mask.any():
             return []
-        key = np.asarray(description.key, dtype=np.float32).ravel()
+        key = self._key(description)
         candidates = []
         for i in self._nearest(key, mask, self.num_candidates):
             dist, yaw = self.descriptor.distance(description, self._descriptions[i])

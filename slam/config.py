@@ -191,9 +191,12 @@ class PseMatchConfig(Section):
 
 
 class PseMatchScConfig(Section):
-    sc_weight: float = Field(0.8, ge=0, le=1, description="pse-match-sc: Scan Context's share of the re-ranking "
+    sc_weight: float = Field(0.9, ge=0, le=1, description="pse-match-sc: Scan Context's share of the re-ranking "
                              "distance (each part divided by its descriptor's own threshold); the two descriptors "
                              "take their pse_match and scan_context sections")
+    key: Literal["scan-context", "joint"] = Field(
+        "scan-context", description="pse-match-sc: the key retrieval searches before re-ranking: scan-context = Scan "
+                                    "Context's ring key; joint = PSE-Match's key and the ring key, each unit length")
 
 
 class LoopClosureConfig(Section):

@@ -89,3 +89,20 @@ def test_scan_context_revisit_with_yaw():
     out = index.query(20, 20.0, query)
     assert out[0].match == 3
     assert abs(np.angle(np.exp(1j * (out[0].yaw - yaw)))) <= sc.sector_width
+
+
+class HeadKeyDescriptor(EuclideanDescriptor):
+    """Searches the first two values of the vector, whatever key a description carries."""
+
+    def index_key(self, description: Description) -> np.ndarray:
+        return np.asarray(description.vector[:2], dtype=np.float32)
+
+
+def test_the_index_searches_the_descriptors_index_key_not_the_stored_one():
+    """Stored keys (a session saved with another key: size 3, pointing elsewhere) are not what is
+    searched: the match nearest by index_key comes first, and mixed key sizes do not matter."""
+    index = DescriptorIndex(HeadKeyDescriptor(), num_candidates=1, exclusion_keyframes=0, exclusion_seconds=0.0)
+    index.add(0, 0.0, Description(np.array([0.0, 0.0, 9.0], np.float32), np.array([9.0, 9.0, 9.0], np.float32)))
+    index.add(1, 1.0, Description(np.array([5.0, 5.0, 0.0], np.float32), np.array([0.0, 0.0], np.float32)))
+    query = Description(np.array([0.1, 0.0, 0.0], np.float32), np.array([0.0, 0.0, 0.0], np.float32))
+    assert [c.match for c in index.query(2, 10.0, query)] == [0]

@@ -203,15 +203,22 @@ def test_train_tiny_writes_resumable_weights(tmp_path):
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped PSE-Match weights (pse-slam train)")
 def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_distances(place_maps):
-    """pse-match-sc: joint key of the two unit keys; distance = the two distances over their
-    thresholds, weighed (1 - sc_weight) and sc_weight (so it lies between them); a turned map
-    stays near itself."""
+    """pse-match-sc: its key is Scan Context's ring key by default, the two unit keys with
+    key="joint"; distance = the two distances over their thresholds, weighed (1 - sc_weight) and
+    sc_weight (so it lies between them); a turned map stays near itself."""
     a, a2, b = place_maps
     fused, pse, sc = get_descriptor("pse-match-sc"), get_descriptor("pse-match"), get_descriptor("scan-context")
     da, db = fused.describe(a), fused.describe(b)
+    np.testing.assert_allclose(da.key, sc.describe(a).key, rtol=1e-6)
+    joint = get_descriptor("pse-match-sc", key="joint")
+    dj = joint.describe(a)
     n = len(pse.describe(a).key)
-    assert np.linalg.norm(da.key[:n]) == pytest.approx(1.0, abs=1e-5)
-    assert np.linalg.norm(da.key[n:]) == pytest.approx(1.0, abs=1e-5)
+    assert len(dj.key) == n + len(da.key)
+    assert np.linalg.norm(dj.key[:n]) == pytest.approx(1.0, abs=1e-5)
+    assert np.linalg.norm(dj.key[n:]) == pytest.approx(1.0, abs=1e-5)
+    # the index searches the key the descriptor names, whatever key a saved description carries
+    np.testing.assert_allclose(fused.index_key(dj), da.key, rtol=1e-6)
+    np.testing.assert_allclose(joint.index_key(da), dj.key, rtol=1e-6)
     d_pse, d_sc = pse.distance(pse.describe(a), pse.describe(b))[0], sc.distance(sc.describe(a), sc.describe(b))[0]
     w = fused.sc_weight
     expect = (1 - w) * d_pse / pse.default_max_distance + w * d_sc / sc.default_max_distance

@@ -1,13 +1,15 @@
-"""PSE-Match re-ranked with Scan Context ("pse-match-sc"): the semantic descriptor proposes, the
-geometric one helps decide.
+"""PSE-Match re-ranked with Scan Context ("pse-match-sc"): the two descriptors decide together.
 
-Retrieval searches a joint key: PSE-Match's key and Scan Context's ring key, each scaled to unit
-length and concatenated, so a place either of them finds near comes up among the candidates.
-`distance` re-ranks them by a weighted mean of the two distances, each divided by its own
-descriptor's loop threshold (so 1.0 is "at both thresholds", and a match good for one and poor for
-the other lands between); Scan Context's share `sc_weight` was chosen on the keyframe maps of a
-SLAM run (`python -m slam.bench.fusion`; the figures: docs/results.md). Yaw: PSE-Match's azimuth-profile estimate, Scan Context's column shift when
-PSE-Match has none. Both stay invariant to the sensor's heading.
+Retrieval searches a key (`key`): by default Scan Context's own ring key ("scan-context"), the
+search Scan Context does alone; "joint" is PSE-Match's key and the ring key, each scaled to unit
+length and concatenated (the default before 2026-12-20: on the keyframe maps SLAM builds, PSE-Match's
+key put wrong places among the candidates more often than it found right ones; docs/results.md,
+section 19). `distance` re-ranks the candidates by a weighted mean of the two distances, each divided
+by its own descriptor's loop threshold (so 1.0 is "at both thresholds", and a match good for one and
+poor for the other lands between); Scan Context's share `sc_weight`. Both were chosen on the keyframe
+maps of SLAM runs of a world family no training saw (`python -m slam.bench.fusion`). Yaw: PSE-Match's
+azimuth-profile estimate, Scan Context's column shift when PSE-Match has none. Both stay invariant to
+the sensor's heading.
 """
 from __future__ import annotations
 
@@ -23,29 +25,51 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return (v / n).astype(np.float32) if n > 0 else np.zeros_like(v, dtype=np.float32)
 
 
+KEYS = ("scan-context", "joint")
+
+
 class PseMatchScanContext:
     """pse_match, scan_context: the parameters of each (the config's loop_closure.pse_match and
-    loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1)."""
+    loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1);
+    key: the retrieval key, one of KEYS (see the module docstring)."""
 
     name = "pse-match-sc"
     default_max_distance = 1.0  # both parts divided by their own thresholds
 
-    def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.8):
-        if not 0.0 <= sc_weight <= 1.0:
-            from slam.errors import ConfigError
+    def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.9,
+                 key: str = "scan-context"):
+        from slam.errors import ConfigError
 
+        if not 0.0 <= sc_weight <= 1.0:
             raise ConfigError(f"pse-match-sc: sc_weight must be in [0, 1], got {sc_weight}")
+        if key not in KEYS:
+            raise ConfigError(f"pse-match-sc: key must be one of {', '.join(KEYS)}, got {key!r}")
         self.pse = PSEMatch(**(pse_match or {}))
         self.sc = ScanContext(**(scan_context or {}))
         self.sc_weight = sc_weight
+        self.key = key
 
     def describe(self, local_map: LocalMap) -> Description:
         """vector: PSE-Match's then Scan Context's; extra: one flat float32 array (so sessions can
         save it) of PSE-Match's azimuth profiles then the Scan Context matrix."""
         p, s = self.pse.describe(local_map), self.sc.describe(local_map)
-        key = np.concatenate([_unit(p.key), _unit(s.key)])
+        vector = np.concatenate([p.vector, s.vector]).astype(np.float32)
         extra = np.concatenate([np.asarray(p.extra, np.float32).ravel(), np.asarray(s.extra, np.float32).ravel()])
-        return Description(np.concatenate([p.vector, s.vector]).astype(np.float32), key, extra)
+        return Description(vector, self._key_of(vector), extra)
+
+    def _key_of(self, vector: np.ndarray) -> np.ndarray:
+        """The retrieval key `key` names, from a fused vector (PSE-Match's key is its vector, Scan
+        Context's ring key the first num_rings values of its own)."""
+        dim = self.pse.cfg.dim
+        ring_key = np.asarray(vector[dim:dim + self.sc.num_rings], np.float32)
+        if self.key == "scan-context":
+            return ring_key.copy()
+        return np.concatenate([_unit(np.asarray(vector[:dim], np.float32)), _unit(ring_key)])
+
+    def index_key(self, description: Description) -> np.ndarray:
+        """The key the index searches for a description, whichever key it was saved with (a session
+        saved before `key` changed still loads)."""
+        return self._key_of(np.asarray(description.vector))
 
     def _parts(self, d: Description) -> tuple[Description, Description]:
         """The PSE-Match and Scan Context descriptions inside a fused one."""
