@@ -83,6 +83,13 @@ class LoopConsistency:
         self.offered.append(rec)
         _insert(graph, rec)
 
+    def finish(self, graph: PoseGraph) -> None:
+        """The end of a run: one group check over every loop (`group_check` with everything), the
+        graph optimized with its verdict, and the loops the graph dropped marked (`settle`)."""
+        self.group_check(graph, everything=True)
+        graph.optimize()
+        self.settle(graph)
+
     def settle(self, graph: PoseGraph) -> None:
         """Mark rejected the loops the graph dropped by itself because no solve was possible with
         them (`PoseGraph.dropped_loops`)."""
@@ -148,8 +155,7 @@ class LoopConsistency:
         if not candidates:
             return
         loops = [(r.match, r.query, r.result.T_match_query, self.information(r)) for r in candidates]
-        weights = (graph.gnc_weights(loops, self.config.probability) if keys is None
-                   else graph.gnc_weights(loops, self.config.probability, keys=keys))
+        weights = graph.gnc_weights(loops, self.config.probability, keys=keys)
         for rec, w in zip(candidates, weights):
             inlier = w >= 0.5
             if inlier and rec.handle is None:

@@ -202,9 +202,7 @@ class SlamPipeline:
             records.extend(self._finish_keyframe(*self._pending.pop(0)))
         if self.loop_closer is not None:
             with self.timer("consistency"):
-                self.consistency.group_check(self.graph, everything=True)
-            self.graph.optimize()
-            self.consistency.settle(self.graph)
+                self.consistency.finish(self.graph)
         return records
 
     def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:

@@ -221,9 +221,9 @@ class _Spy(PoseGraph):
         self.seen.append(("gate", np.linalg.inv(covariance)))
         return super().loop_chi2(match, query, T, covariance)
 
-    def gnc_weights(self, loops, probability):
+    def gnc_weights(self, loops, probability, keys=None):
         self.seen += [("gnc", info) for *_, info in loops]
-        return super().gnc_weights(loops, probability)
+        return super().gnc_weights(loops, probability, keys=keys)
 
     def add_loop(self, match, query, T, information):
         self.seen.append(("graph", np.asarray(information)))

@@ -105,7 +105,7 @@ def replay(config, odom: np.ndarray, loops, mode: dict, fraction: float, seed: i
         graph.optimize()
         if consistency.keyframe_done():
             consistency.group_check(graph)
-    consistency.group_check(graph, everything=True)
+    consistency.finish(graph)
     est = graph.poses()
     return np.array([k.scan for k in keyframes]), np.stack([est[k.id] for k in keyframes]), consistency.summary()
 

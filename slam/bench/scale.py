@@ -221,12 +221,10 @@ class _Backend:
             self.seconds[key].append(s)
 
     def finish(self) -> None:
-        """The end of the run, as SlamPipeline.finish: a last group check, optimize, settle (not in the stats)."""
+        """The end of the run, as SlamPipeline.finish (`LoopConsistency.finish`; not in the stats)."""
         if self.checks is not None:
             t0 = time.perf_counter()
-            self.checks.group_check(self.graph, everything=True)
-            self.graph.optimize()
-            self.checks.settle(self.graph)
+            self.checks.finish(self.graph)
             self.final_group_check_s = time.perf_counter() - t0
 
     def report(self, gt: np.ndarray) -> dict:
