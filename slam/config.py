@@ -201,8 +201,8 @@ class PseMatchScConfig(Section):
 
 class LoopClosureConfig(Section):
     enabled: bool = True
-    descriptor: str = Field("pse-match-sc", description="loop descriptor: pse-match-sc (PSE-Match re-ranked with "
-                            "Scan Context), pse-match, scan-context, m2dp, fast-histogram")
+    descriptor: str = Field("pse-match-sc", description="loop descriptor: pse-match-sc (PSE-Match and Scan Context "
+                            "together: Scan Context's candidates re-ranked by both), pse-match, scan-context, m2dp, fast-histogram")
     scan_context: ScanContextConfig = ScanContextConfig()
     m2dp: M2dpConfig = M2dpConfig()
     fast_histogram: FastHistogramConfig = FastHistogramConfig()

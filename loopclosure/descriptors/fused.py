@@ -1,4 +1,4 @@
-"""PSE-Match re-ranked with Scan Context ("pse-match-sc"): the two descriptors decide together.
+"""PSE-Match and Scan Context together ("pse-match-sc"): one search, both descriptors re-rank.
 
 Retrieval searches a key (`key`): by default Scan Context's own ring key ("scan-context"), the
 search Scan Context does alone; "joint" is PSE-Match's key and the ring key, each scaled to unit

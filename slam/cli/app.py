@@ -63,7 +63,7 @@ DATA_ARG = typer.Argument(..., help="Dataset root (KITTI root or sequence folder
 LOADER_OPT = typer.Option("kitti", "--dataloader", "-d", help="kitti | nclt | rosbag | folder")
 SEQ_OPT = typer.Option(None, "--sequence", "-s", help="KITTI sequence id, e.g. 00")
 TOPIC_OPT = typer.Option(None, "--topic", help="PointCloud2 topic of a bag (default: the only one)")
-DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor: pse-match-sc (default: PSE-Match re-ranked with Scan Context), pse-match, scan-context, m2dp, fast-histogram")
+DESC_OPT = typer.Option(None, "--descriptor", help="loop descriptor: pse-match-sc (default: PSE-Match and Scan Context together), pse-match, scan-context, m2dp, fast-histogram")
 LOCAL_MAP_OPT = typer.Option(None, "--local-map", help="keyframe local map: dom | accumulate | scan (default: the config's)")
 VIEWER_OPT = typer.Option(False, "--viewer", help="stream the run to a live rerun viewer (rerun-sdk)")
 SAVE_RRD_OPT = typer.Option(None, "--save-rrd", help="write a rerun recording of the run here (open it: rerun FILE.rrd)")
