@@ -84,6 +84,7 @@ def revisit_direction(gt_q: np.ndarray, gt_eligible: np.ndarray) -> str | None:
 def main(argv: list[str] | None = None) -> None:
     from loopclosure.descriptors.base import get_descriptor
     from loopclosure.descriptors.fused import KEYS
+    from slam import geometry
     from slam.datasets.kitti import read_calib_tr
     from slam.config import load_config
     from slam.datasets.poses_io import read_kitti_poses
@@ -110,8 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         raise DataError(retrieval, "missing: the results folder of a finished run has it")
     gt = read_kitti_poses(args.results / "ground_truth_kitti.txt")
     if args.calib is not None:
-        Tr = read_calib_tr(args.calib)  # LiDAR -> camera: the KITTI reader's to_gt_frame, undone
-        gt = np.linalg.inv(Tr) @ gt @ Tr
+        gt = geometry.change_frame(gt, read_calib_tr(args.calib))  # camera -> LiDAR (Tr: LiDAR -> camera)
     keys = [k.strip() for k in args.keys.split(",") if k.strip()]
     bad = [k for k in keys if k not in (*KEYS, "exhaustive")]
     if bad:
