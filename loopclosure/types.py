@@ -11,11 +11,14 @@ import numpy as np
 class LocalMap:
     """A keyframe's dense local map, in the keyframe's sensor frame.
 
-    points: (N,3) float64 metres; labels: (N,) uint32 SemanticKITTI ids or None.
+    points: (N,3) float64 metres; labels: (N,) uint32 SemanticKITTI ids or None; view: (M,3) the
+    keyframe's own sweep in the same frame (a single scan's map: its points), for tests that need
+    one viewpoint (the geometric segmenter's porosity), or None where the map has none.
     """
 
     points: np.ndarray
     labels: np.ndarray | None = None
+    view: np.ndarray | None = None
 
 
 @dataclass

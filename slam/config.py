@@ -188,6 +188,9 @@ class PseMatchConfig(Section):
     wall_normal_z: float | None = Field(None, gt=0, le=1, description="geometric segmenter: a structure patch "
                                         "(1 m column x 0.5 m height) whose normal has a larger |z| is not a wall but "
                                         "an object (hedges, tree lines); e.g. 0.3 on real scans; None: off")
+    porous_share: float | None = Field(0.01, ge=0, le=1, description="geometric segmenter: a 2 m column of structure "
+                                       "where more than this share of the keyframe scan's beams beside its points went "
+                                       "on past them is not a wall but an object (vegetation, fences); None: off")
 
 
 class PseMatchScConfig(Section):

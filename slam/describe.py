@@ -27,7 +27,7 @@ def describe_sequence(dataset: Dataset, config: SlamConfig, output: Path, progre
         except BadScanError:
             rows.append(None)
             continue
-        rows.append(descriptor.describe(LocalMap(frame.points, frame.labels)).vector)
+        rows.append(descriptor.describe(LocalMap(frame.points, frame.labels, view=frame.points)).vector)
     width = next((len(r) for r in rows if r is not None), None)
     if width is None:
         raise SlamError(f"{getattr(dataset, 'name', 'dataset')}: no readable scan to describe")

@@ -175,7 +175,8 @@ def test_shipped_descriptor_is_yaw_invariant_and_tells_places_apart(place_maps):
     assert desc.distance(desc.describe(a2), da)[0] < d_other  # same place, other pass, 2 m on
     for deg in (17.0, 95.0, 200.0, 333.0):
         T = geometry.make(geometry.rot_z(np.radians(deg)), np.zeros(3))  # the sensor turned by -deg
-        turned = LocalMap(geometry.transform_points(T, a.points.astype(np.float64)).astype(np.float32), a.labels)
+        points, view = (geometry.transform_points(T, p.astype(np.float64)).astype(np.float32) for p in (a.points, a.view))
+        turned = LocalMap(points, a.labels, view)  # the keyframe's own sweep turns with it
         d_turn, yaw = desc.distance(desc.describe(turned), da)
         assert d_turn < 0.35 * d_other, (deg, d_turn, d_other)
         err = np.angle(np.exp(1j * (yaw - np.radians(-deg))))

@@ -16,13 +16,18 @@ def seqs():
     return sequences(FRAMES)
 
 
-def test_geometric_segmenter_on_real_scans_finds_the_ground_and_the_wall_test_helps(seqs):
-    """Ground is easy on real HDL-64E scans; the wall test turns hedges and tree lines to objects
-    on the sequences it was chosen on, and loses no more than a point on the held-out ones."""
+def test_geometric_segmenter_on_real_scans_finds_the_ground_and_the_wall_tests_help(seqs):
+    """Ground is easy on real HDL-64E scans; the porosity test (the default) and the wall test
+    turn vegetation, fences and tree lines to objects on the sequences they were chosen on, and
+    lose no more than a point on the held-out ones."""
     names = [s.name for s in seqs]
     tuned, held = [n for n in names if n in TUNED], [n for n in names if n not in TUNED]
-    plain, _ = measure("geometric", {}, seqs)
-    wall, _ = measure("geometric", {"wall_normal_z": 0.3}, seqs)
+    plain, _ = measure("geometric", {"porous_share": None}, seqs)
+    porous, _ = measure("geometric", {}, seqs)
+    assert pooled(porous, tuned)[1] > pooled(plain, tuned)[1] + 0.1  # structure
+    assert pooled(porous, tuned)[2] > pooled(plain, tuned)[2] + 0.2  # object
+    assert pooled(porous, held).mean() > pooled(plain, held).mean() - 0.01
+    wall, _ = measure("geometric", {"porous_share": None, "wall_normal_z": 0.3}, seqs)
     assert pooled(plain, names)[0] > 0.85  # ground
     assert pooled(wall, tuned)[2] > pooled(plain, tuned)[2] + 0.1  # object
     assert pooled(wall, tuned).mean() > pooled(plain, tuned).mean() + 0.03

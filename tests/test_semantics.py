@@ -121,6 +121,54 @@ def test_geometric_segmenter_tells_a_hedge_from_a_facade():
     assert np.mean(rules_only[is_hedge & up] == STRUCTURE) > 0.9
 
 
+def _sweep_through_a_fence(beams: int, fov: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One sweep of `beams` x 1024 from 1.73 m up: ground, a 4.5 m fence (a hedge, a screen) at
+    x = 10 that every other beam passes through (to a wall 15 m behind it), a solid 6 m facade at
+    x = -12. (points, is_fence, is_facade)."""
+    el = np.radians(np.linspace(*fov, beams))[:, None]
+    az = np.radians(np.linspace(-180, 180, 1024, endpoint=False))[None, :]
+    d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), -1).reshape(-1, 3)
+    passes = np.repeat(np.arange(beams) % 2 == 1, 1024)
+    best = np.full(len(d), np.inf)
+    kind = np.zeros(len(d), int)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[:, 2] < 0, -1.73 / d[:, 2], np.inf)  # ground
+        best = np.minimum(best, t)
+        for k, (x, y0, y1, top) in enumerate([(10.0, 2.0, 12.0, 2.77), (-12.0, -10.0, 10.0, 4.27),
+                                              (25.0, -20.0, 20.0, 4.27)], start=1):
+            t = x / d[:, 0]
+            p = t[:, None] * d
+            hit = (t > 0) & (p[:, 1] >= y0) & (p[:, 1] <= y1) & (p[:, 2] <= top) & (p[:, 2] > -1.73)
+            if k == 1:
+                hit &= ~passes
+            closer = hit & (t < best)
+            best[closer], kind[closer] = t[closer], k
+    keep = best < 60
+    return best[keep, None] * d[keep], (kind == 1)[keep], (kind == 2)[keep]
+
+
+@pytest.mark.parametrize("beams, fov", [(64, (-24.8, 2.0)), (32, (-30.67, 10.67))])  # HDL-64E, HDL-32E
+def test_porosity_tells_a_fence_the_beams_pass_from_a_facade_that_stops_them(beams, fov):
+    """A fence that half the beams pass through and a solid facade, both long and high: by their
+    rules both are walls; with the sweep as the view only the facade stays STRUCTURE (the beams
+    looked at above and below follow the sensor's beam spacing); without a view (a map with no
+    keyframe scan) there is no porosity test."""
+    from loopclosure.semantics.geometric import porosity
+
+    points, is_fence, is_facade = _sweep_through_a_fence(beams, fov)
+    share = porosity(points, points)
+    assert share[is_fence].mean() > 0.3 and share[is_facade].mean() < 0.01
+    up = points[:, 2] > -1.4
+    seg = get_segmenter("geometric")
+    rules_only = seg.segment(points)
+    assert np.mean(rules_only[is_fence & up] == STRUCTURE) > 0.9
+    tested = seg.segment(points, view=points)
+    assert np.mean(tested[is_fence & up] == OBJECT) > 0.9
+    assert np.mean(tested[is_facade & up] == STRUCTURE) > 0.9
+    off = get_segmenter("geometric", porous_share=None).segment(points, view=points)
+    assert np.array_equal(off, rules_only)
+
+
 def test_learned_segmenter_ships_small_weights_and_beats_all_ground(scan):
     from loopclosure.semantics.learned import DEFAULT_WEIGHTS
 

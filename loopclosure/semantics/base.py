@@ -14,12 +14,14 @@ class Segmenter(Protocol):
 
     points: (N,3) float metres, sensor frame (z up, sensor at the origin), a single scan or a
     keyframe's local map. labels: (N,) SemanticKITTI ids when the data has them, else None.
-    Returns (N,) uint8 attributes.
+    view: (M,3) the single sweep from the same origin (a scan: its points; a local map: its
+    keyframe's scan; `LocalMap.view`) or None. Returns (N,) uint8 attributes.
     """
 
     name: str
 
-    def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray: ...
+    def segment(self, points: np.ndarray, labels: np.ndarray | None = None,
+                view: np.ndarray | None = None) -> np.ndarray: ...
 
 
 _REGISTRY: Registry[Segmenter] = Registry("segmenter", {

@@ -12,6 +12,13 @@
    signs) is OBJECT. With `wall_normal_z` set, structure points whose 1 m patch is not a vertical
    surface (its normal's |z| above it) are OBJECT too: hedges and tree lines are long and high, not
    flat. Off by default (its trade-off, real scans against synthetic maps: docs/results.md).
+4. Porosity (on by default, `porous_share`; needs the cloud's view, the single sweep seen from
+   its origin: a scan is its own, a local map has its keyframe's scan, `LocalMap.view`): STRUCTURE
+   points of 2 m columns where the beams passed through become OBJECT. A point is porous when a
+   beam just above or below it in the view went on more than `porous_gap` of its range beyond it;
+   walls stop beams, vegetation, fences and railings let them through. A column is porous when
+   more than porous_share of its structure points' neighbouring beams went on (see `porosity`).
+   Without a view (a DOM map, a cloud from elsewhere) there is no porosity test.
 Points more than 1 m below the ground are UNKNOWN.
 
 The sensor (loopclosure/semantics/sensor.py): its height above the ground (Patchwork++'s seeds,
@@ -41,6 +48,7 @@ from loopclosure.semantics.sensor import REFERENCE_HEIGHT_M, SensorModel, Sensor
 _BANDS = (1.0, 1.8, 2.6, 4.0)  # upper edges (m above ground) of the height bands above the ground band
 _LOW, _ABOVE_CAR, _TALL = 2, 2, 3  # bands < _LOW: car body; band _ABOVE_CAR: over a car roof; >= _TALL: tall
 _GROUND_BLOCK = 2  # ground columns are 2 x 2 object columns
+_POROUS_SAMPLES = 16_000  # structure points whose porosity is measured, at most (evenly spread)
 
 
 class GeometricSegmenter:
@@ -61,7 +69,8 @@ class GeometricSegmenter:
                  cell: float = 0.5, ground_band: float = 0.2, car_length: tuple[float, float] = (2.0, 6.5),
                  car_max_width: float = 3.5, structure_height: float = 4.0, structure_length: float = 4.0,
                  ceiling_margin: float = 0.35, wall_reach: float = 0.2, wall_high: float = 0.3,
-                 ground_points: int = 15_000, align_step_deg: float = 5.0, wall_normal_z: float | None = None):
+                 ground_points: int = 15_000, align_step_deg: float = 5.0, wall_normal_z: float | None = None,
+                 porous_share: float | None = 0.01, porous_gap: float = 0.1):
         self.sensor = SensorModel(sensor_height_m, vertical_fov_deg, window=sensor_window)
         self.level_tilt_deg = level_tilt_deg
         self.state: SensorState | None = None
@@ -69,6 +78,7 @@ class GeometricSegmenter:
         self.radius, self.cell, self.ground_band = radius, cell, ground_band
         self.align_step_deg = align_step_deg
         self.wall_normal_z = wall_normal_z
+        self.porous_share, self.porous_gap = porous_share, porous_gap
         self.car_length, self.car_max_width = car_length, car_max_width
         self.structure_height, self.structure_length = structure_height, structure_length
         self.wall_reach, self.wall_high = wall_reach, wall_high
@@ -76,11 +86,18 @@ class GeometricSegmenter:
         self.ceiling_margin = ceiling_margin
         self._ceilings: dict[tuple[int, float], np.ndarray] = {}
 
-    def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
+    def segment(self, points: np.ndarray, labels: np.ndarray | None = None,
+                view: np.ndarray | None = None) -> np.ndarray:
+        """Attributes (N,) of points (N,3) in the sensor frame; view: the single sweep (M,3) taken
+        from the same origin (a single scan: the points themselves; a local map: its keyframe's
+        scan) for the porosity test (None: no porosity test)."""
+        own_view = view is points
         points = np.ascontiguousarray(points, dtype=np.float32)
+        view = points if own_view else view
         out = np.full(len(points), GROUND, dtype=np.uint8)
         if len(points) == 0:
             return out
+        seen = points  # as the sensor saw them (its origin), before any levelling or turning
         self.state = state = self.sensor.update(points, need_plane=self.level_tilt_deg is not None)
         plane, tilt = state.plane, self.level_tilt_deg
         if tilt is not None and plane is not None and plane.tilt_deg > tilt:
@@ -97,7 +114,25 @@ class GeometricSegmenter:
             out[above] = self._classify_above(points[above, 2], h[above], cells, grid, state.fov_deg[1])
             if self.wall_normal_z is not None:
                 self._unflat_walls(points[above], h[above], cells, grid, out[above], above, out)
+            if self.porous_share is not None and view is not None and len(view):
+                self._porous_columns(view, seen, ij, grid, out)
         return out
+
+    def _porous_columns(self, view: np.ndarray, points: np.ndarray, ij: np.ndarray, grid: Grid,
+                        out: np.ndarray) -> None:
+        """STRUCTURE points in out of 2 m columns (blocks of 4 x 4 cells of grid; ij (N,2) the
+        points' cells) where more than porous_share of the structure points are porous
+        (`porosity` of points (N,3) in view's (M,3) range image, both in the sensor frame) become
+        OBJECT."""
+        s = np.flatnonzero(out == STRUCTURE)
+        if len(s) == 0:
+            return
+        block = grid.coarser(4).flat(ij[s] // 4)
+        sample = np.arange(0, len(s), max(1, len(s) // _POROUS_SAMPLES))  # a share needs no more
+        n = np.bincount(block[sample], minlength=grid.coarser(4).size ** 2)
+        queries = s[sample] if view is points else points[s[sample]]  # a scan is its own view
+        porous = np.bincount(block[sample], weights=porosity(view, queries, self.porous_gap), minlength=len(n))
+        out[s[porous[block] > self.porous_share * np.maximum(n[block], 1)]] = OBJECT
 
     def _unflat_walls(self, points: np.ndarray, h: np.ndarray, cells: np.ndarray, grid: Grid,
                       attrs: np.ndarray, index: np.ndarray, out: np.ndarray) -> None:
@@ -211,6 +246,68 @@ class GeometricSegmenter:
                 & (comp.fraction(high) >= self.wall_high))
         out[comp.per_cell(wall)] = STRUCTURE
         return out
+
+
+def porosity(view: np.ndarray, queries: np.ndarray, gap: float = 0.1, azimuth_bins: int = 1024,
+             elevation_deg: float = 0.45, rows: int | None = None) -> np.ndarray:
+    """(K,) share of the beams beside each of queries (K,3) (or (K,) indices of view's points)
+    that went on: of the occupied cells
+    within `rows` above and below a query's cell, in the same column, of the range image of view
+    (N,3) (a single sweep seen from the origin, the sensor; any one range per elevation_deg x
+    360/azimuth_bins deg cell), those whose range is more than max(gap * r, 0.3 m) beyond the query's
+    r. A beam passed the point and went on: vegetation, fences and railings let beams through,
+    walls stop them. Vertical neighbours only: along a wall at grazing incidence the range grows
+    fast with azimuth, not with elevation. rows None: from the view's beam spacing (`beam_rows`;
+    2 for a HDL-64E, 4 for a HDL-32E). Queries may be other points than the view's (a local map's,
+    in the frame of the keyframe whose scan is the view): a point another scan saw where the
+    view's beams passed is porous too."""
+    width = azimuth_bins
+    row_v, col_v, r_v = _range_cells(view, width, elevation_deg)
+    rows = beam_rows(row_v, col_v) if rows is None else rows
+    pixel_v = row_v * width + col_v
+    if queries.ndim == 1:  # points of the view itself
+        pixel_q, r_q = pixel_v[queries], r_v[queries]
+    else:
+        row_q, col_q, r_q = _range_cells(queries, width, elevation_deg)
+        pixel_q = row_q * width + col_q
+    pad = rows * width  # empty rows below the lowest and above the highest cell
+    image = np.full(int(max(pixel_v.max(initial=0), pixel_q.max(initial=0))) + 2 * pad + width, -np.inf, np.float32)
+    image[pixel_v + pad] = r_v  # empty cells stay -inf: never beyond
+    beyond = r_q + np.maximum(np.float32(gap) * r_q, np.float32(0.3))
+    behind, occupied = np.zeros(len(r_q), np.float32), np.zeros(len(r_q), np.float32)
+    for d in range(-rows, rows + 1):
+        if d:
+            v = image[pixel_q + (pad + d * width)]
+            occupied += v > -np.inf
+            behind += v > beyond
+    return behind / np.maximum(occupied, 1)
+
+
+def beam_rows(row: np.ndarray, col: np.ndarray, every: int = 8) -> int:
+    """Image rows to look up and down so that a neighbouring beam is in reach: the beam spacing
+    in rows (the lower quartile of the gaps between occupied cells down a column, over every
+    `every`-th column; cells row, col (N,); a thinned sweep has larger gaps, not smaller) plus
+    one, at least 2, at most 12."""
+    some = col % every == 0
+    occupied = np.zeros((int(col.max(initial=0)) // every + 1, int(row.max(initial=0)) + 1), bool)
+    occupied[col[some] // every, row[some]] = True
+    c, r = np.nonzero(occupied)  # column by column, rows ascending
+    gaps = np.diff(r)[c[1:] == c[:-1]]
+    spacing = int(np.percentile(gaps, 25)) if len(gaps) else 1
+    return int(np.clip(spacing + 1, 2, 12))
+
+
+def _range_cells(points: np.ndarray, width: int, elevation_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, column, range) (N,) of points (N,3) in a range image `width` columns wide whose rows
+    are elevation_deg apart (sin of the elevation, so exact near the horizon)."""
+    points = np.asarray(points, dtype=np.float32)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    r = np.sqrt(x * x + y * y + z * z)
+    col = np.minimum(((np.arctan2(y, x) + np.float32(np.pi)) * np.float32(width / (2 * np.pi))).astype(np.int32),
+                     width - 1).astype(np.int64)
+    sin_el = z / np.maximum(r, np.float32(1e-6))
+    row = ((sin_el + np.float32(1)) * np.float32(1 / np.radians(elevation_deg))).astype(np.int64)
+    return row, col, r
 
 
 class _Components:

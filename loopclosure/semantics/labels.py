@@ -9,7 +9,8 @@ from loopclosure.semantics.attributes import attributes_from_labels
 class LabelSegmenter:
     name = "labels"
 
-    def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
+    def segment(self, points: np.ndarray, labels: np.ndarray | None = None,
+                view: np.ndarray | None = None) -> np.ndarray:
         if labels is None:
             from slam.errors import ConfigError
 

@@ -67,7 +67,8 @@ class LearnedSegmenter:
             logits = self.net(torch.from_numpy(image)[None])
         return logits[0].argmax(1).to(torch.uint8).numpy()
 
-    def segment(self, points: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
+    def segment(self, points: np.ndarray, labels: np.ndarray | None = None,
+                view: np.ndarray | None = None) -> np.ndarray:
         if len(points) == 0:
             return np.zeros(0, dtype=np.uint8)
         ri = project(points, self.spec)

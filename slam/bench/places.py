@@ -380,7 +380,7 @@ def _describe_pass(seed: int, world, places: np.ndarray, pass_: Pass, descriptor
             if name in failed:
                 continue
             full = maps[name.split("@")[1] if drive else None]
-            lm = full if method_entry(name).uses_labels else LocalMap(full.points, None)
+            lm = full if method_entry(name).uses_labels else LocalMap(full.points, None, view=full.view)
             t0, c0 = time.perf_counter(), time.process_time()
             try:
                 d = desc.describe(lm)

@@ -8,8 +8,10 @@ estimates run over a sequence, as in a SLAM run). IoU is summed over all points,
 slam/bench/segmentation_iou.py does (UNKNOWN predictions count as wrong), for the sequences whose
 frames chose the geometric thresholds (`--tuned`; the wall-flatness threshold was chosen on them) and for the
 others, which no choice saw. Time is the median ms per scan on this process's threads.
-Rows: geometric (the default), geometric with the wall-flatness test (`wall_normal_z` 0.3, chosen
-on the tuned sequences), the learned range-image network (trained on synthetic scans only).
+Rows: geometric (the default, with its porosity test: `porous_share` 0.01, chosen on the tuned
+sequences), geometric without the porosity test, geometric with the wall-flatness test too
+(`wall_normal_z` 0.3, chosen on the tuned sequences), the learned range-image network (trained on
+synthetic scans only). Each scan is its own view (`Segmenter.segment`'s view).
 """
 from __future__ import annotations
 
@@ -25,8 +27,8 @@ from loopclosure.semantics.base import Segmenter, get_segmenter
 from slam.datasets.kitti import read_bin, read_labels
 
 TUNED = ("00", "01", "02", "03", "04", "05")
-ROWS = {"geometric": ("geometric", {}), "geometric, wall test 0.3": ("geometric", {"wall_normal_z": 0.3}),
-        "learned": ("learned", {})}
+ROWS = {"geometric": ("geometric", {}), "geometric, no porosity test": ("geometric", {"porous_share": None}),
+        "geometric, wall test 0.3": ("geometric", {"wall_normal_z": 0.3}), "learned": ("learned", {})}
 
 
 def sequences(root: Path) -> list[Path]:
@@ -54,7 +56,7 @@ def measure_with(make: Callable[[], Segmenter], seqs: list[Path]) -> tuple[dict,
             points = read_bin(f)[:, :3]
             truth = attributes_from_labels(read_labels(seq / "labels" / f"{f.stem}.label", len(points)))
             t = time.perf_counter()
-            pred = seg.segment(points)
+            pred = seg.segment(points, view=points)
             times.append(time.perf_counter() - t)
             i, u = attribute_overlap(truth, pred)
             inter, union = inter + i, union + u

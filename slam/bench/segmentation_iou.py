@@ -39,7 +39,7 @@ def measure(segmenter, samples: list[LabelledCloud]) -> tuple[np.ndarray, float,
     inter, union, times = np.zeros(len(ATTRS)), np.zeros(len(ATTRS)), []
     for c in samples:
         t = time.perf_counter()
-        pred = segmenter.segment(c.points, c.labels if segmenter.name == "labels" else None)
+        pred = segmenter.segment(c.points, c.labels if segmenter.name == "labels" else None, view=c.view)
         times.append(time.perf_counter() - t)
         i, u = attribute_overlap(attributes_from_labels(c.labels), pred)
         inter, union = inter + i, union + u

@@ -1,9 +1,10 @@
 """Keyframe local maps, three kinds behind one interface (`LocalMapBuilder`):
 
 - `dom`: the dynamic occupancy map (slam/local_maps/dom.py) updated by every scan; a keyframe's map is its
-  export: the occupied leaves around the keyframe, with majority-vote attributes.
-- `accumulate`: the scans within +-window/2 of travel around the keyframe, merged and voxelised.
-- `scan`: the keyframe's own scan.
+  export: the occupied leaves around the keyframe, with majority-vote attributes (no `LocalMap.view`).
+- `accumulate`: the scans within +-window/2 of travel around the keyframe, merged and voxelised; its
+  view is the keyframe's own (downsampled) scan.
+- `scan`: the keyframe's own scan (its own view).
 
 Every kind builds the map of a keyframe once the robot has travelled half a window past it, so
 it holds the street on both sides of the keyframe: scale drift of the odometry then stretches it
@@ -128,10 +129,13 @@ class AccumulatedLocalMap(_Travel):
             rows += T[:3, 3]
             start += len(s.points)
         merged = None if any(s.labels is None for s in window) else np.concatenate([s.labels for s in window])
+        own = min(window, key=lambda s: abs(s.travelled - centre))  # the keyframe's own scan
+        T = T_kf_world @ own.T_world_scan
+        view = (own.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         x, y, z = points[:, 0], points[:, 1], points[:, 2]
         near = np.flatnonzero(x * x + y * y + z * z < self.max_range**2)
         points, merged, _ = geometry.voxel_downsample(points, self.voxel_size, merged, rows=near)
-        return LocalMap(points.astype(np.float32), merged)
+        return LocalMap(points.astype(np.float32), merged, view)
 
 
 class DomLocalMap(_Travel):

@@ -18,10 +18,12 @@ from slam.datasets.poses_io import read_kitti_poses
 
 @dataclass
 class LabelledCloud:
-    """points (N,3) float32 m in a sensor frame (z up); labels (N,) uint32 SemanticKITTI ids."""
+    """points (N,3) float32 m in a sensor frame (z up); labels (N,) uint32 SemanticKITTI ids; view:
+    the sweep of the frame's own scan (`LocalMap.view`)."""
 
     points: np.ndarray
     labels: np.ndarray
+    view: np.ndarray | None = None
 
 
 class LabelledSequence:
@@ -41,7 +43,7 @@ class LabelledSequence:
     def scan(self, k: int) -> LabelledCloud:
         pts = read_bin(self.scans[k])[:, :3]
         lab = np.fromfile(self.dir / "labels" / f"{self.scans[k].stem}.label", dtype=np.uint32)
-        return LabelledCloud(pts, lab)
+        return LabelledCloud(pts, lab, pts)
 
     def local_map(self, centre: int, num_scans: int = 5, voxel: float = 0.3, max_range: float = 60.0) -> LabelledCloud:
         """Scans centre-num_scans//2 .. (num_scans of them, shifted to stay inside the sequence), each
@@ -54,10 +56,11 @@ class LabelledSequence:
             pts, lab = self._downsampled(k, voxel, max_range)
             chunks.append(geometry.transform_points(T_c_world @ self.poses[k], pts))
             labels.append(lab)
+        view = chunks[centre - lo].astype(np.float32)
         pts, lab = np.concatenate(chunks), np.concatenate(labels)
         near = np.einsum("ij,ij->i", pts, pts) < max_range**2
         pts, lab, _ = geometry.voxel_downsample(pts, voxel, lab, rows=near)
-        return LabelledCloud(pts.astype(np.float32), lab)
+        return LabelledCloud(pts.astype(np.float32), lab, view)
 
     def _downsampled(self, k: int, voxel: float, max_range: float) -> tuple[np.ndarray, np.ndarray]:
         """Scan k voxelised (float64 points, labels), kept for the next maps (a few MB per scan)."""

@@ -110,15 +110,17 @@ def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range:
     for n_done, k in enumerate(keys):
         near = np.flatnonzero(np.abs(travelled - travelled[k]) <= window_m / 2)[:: 2]
         T_inv = geometry.inv(gt[k])
-        pts, lab = [], []
+        pts, lab, view = [], [], None
         for j in near:
             frame = seq[j]
             pts.append(geometry.transform_points(T_inv @ gt[j], frame.points.astype(np.float64)))
             lab.append(frame.labels if frame.labels is not None else np.zeros(len(frame.points), np.uint32))
+            view = frame.points if j == k else view
         p, l = np.concatenate(pts), np.concatenate(lab)
         keep = np.einsum("ij,ij->i", p, p) < map_range**2
         p, l, _ = geometry.voxel_downsample(p[keep], voxel_size, l[keep])
-        attributes = seg.segment(p, l if has_labels else None)
+        view = seq[k].points if view is None else view  # the keyframe's own sweep
+        attributes = seg.segment(p, l if has_labels else None, view=view)
         grids.append(spherical_projection(p, attributes, n=grid, max_range=max_range, zoom=zoom).astype(np.float16))
         xy.append(gt[k][:2, 3])
         if progress is not None:
