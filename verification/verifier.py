@@ -43,6 +43,10 @@ class Verifier:
         by a whole repeat (0: off).
     require_converged: reject when small_gicp did not report convergence.
     stop_on_accept: stop trying guesses at the first one that passes every gate.
+    refine_with_view: an accepted loop is registered once more, the query keyframe's own scan
+        (`LocalMap.view`, not bent by the odometry's drift inside its window) against the match
+        map, from the accepted transform, final stage only; its transform replaces the map's when
+        it passes the same gates (its covariance stays the map's).
 
     The covariance (`covariance`, and its inverse as the result's `information`) is the one every
     later stage uses: the consistency gate, the group check and the pose graph's loop factor.
@@ -63,6 +67,7 @@ class Verifier:
         min_information_ratio: float,
         require_converged: bool = True,
         stop_on_accept: bool = True,
+        refine_with_view: bool = False,
         cache_size: int = 16,
     ):
         self.registration = registration
@@ -76,6 +81,7 @@ class Verifier:
         self.min_information_ratio = min_information_ratio
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
+        self.refine_with_view = refine_with_view
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
@@ -179,8 +185,17 @@ class Verifier:
                 break
         name, out, m, ok, reason = best
         info = self.information(out) if ok else np.zeros((6, 6))
+        T = out.T
+        if ok and self.refine_with_view and query_map.view is not None and len(query_map.view) >= n_min:
+            view = self.registration.prepare(query_map.view)
+            fine = self.registration.align_prepared(view, tgt, out.T, coarse=False)
+            mv = self.acceptance.metrics(transform_points(fine.T, view.points), target, view.normals @ fine.T[:3, :3].T)
+            refined, why = self._gate(fine, out.T, mv)
+            tried["view"] = {"fitness": mv.fitness, "rmse": mv.rmse, "overlap": mv.overlap,
+                             "structure_fitness": mv.structure_fitness, "reason": why}
+            T = fine.T if refined else T
         return VerificationResult(
-            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
+            accepted=ok, T_match_query=T, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
                    "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
