@@ -176,8 +176,7 @@ class Verifier:
             out, m, ok, reason = attempt(T_guess, coarse=not fine_first)
             if fine_first and not ok:
                 out, m, ok, reason = attempt(T_guess, coarse=True)
-            tried[name] = {"fitness": m.fitness, "rmse": m.rmse, "overlap": m.overlap,
-                           "structure_fitness": m.structure_fitness, "reason": reason}
+            tried[name] = _summary(m, reason)
             logger.debug("guess %s: fitness %.2f rmse %.3f overlap %.2f -> %s", name, m.fitness, m.rmse, m.overlap, reason)
             if best is None or (ok, out.converged, m.fitness) > (best[3], best[1].converged, best[2].fitness):
                 best = (name, out, m, ok, reason)
@@ -191,8 +190,7 @@ class Verifier:
             fine = self.registration.align_prepared(view, tgt, out.T, coarse=False)
             mv = self.acceptance.metrics(transform_points(fine.T, view.points), target, view.normals @ fine.T[:3, :3].T)
             refined, why = self._gate(fine, out.T, mv)
-            tried["view"] = {"fitness": mv.fitness, "rmse": mv.rmse, "overlap": mv.overlap,
-                             "structure_fitness": mv.structure_fitness, "reason": why}
+            tried["view"] = _summary(mv, why)
             T = fine.T if refined else T
         return VerificationResult(
             accepted=ok, T_match_query=T, information=info, fitness=m.fitness, rmse=m.rmse,
@@ -202,6 +200,12 @@ class Verifier:
                    "translation_ratio": translation_conditioning(out.H),
                    "registration_covariance": registration_covariance(out)},
         )
+
+
+def _summary(m, reason: str) -> dict:
+    """What one registration attempt measured (`VerificationResult.extra["guesses"]`)."""
+    return {"fitness": m.fitness, "rmse": m.rmse, "overlap": m.overlap, "structure_fitness": m.structure_fitness,
+            "reason": reason}
 
 
 def translation_sigma(C: np.ndarray) -> float:
