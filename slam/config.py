@@ -265,10 +265,6 @@ class VerificationConfig(Section):
     structure_max_normal_z: float = Field(0.7, gt=0, le=1, description="points with |normal z| below are structure")
     min_structure_fitness: float = Field(0.4, ge=0, le=1, description="fitness of walls/poles alone; ground aligns anywhere")
     min_points: int = Field(100, ge=1, description="maps with fewer points are rejected")
-    refine_with_view: bool = Field(False, description="register an accepted loop once more with the query "
-                                   "keyframe's own scan against the match map (not bent by the odometry's drift "
-                                   "inside the query's window); its transform replaces the map's if it passes the "
-                                   "same gates")
     covariance_inflation: float = Field(700.0, gt=0, description="the loop's covariance is this times the "
                                         "covariance its ICP residuals give (residual variance per inlier times the "
                                         "inverse GICP Hessian, metres and radians), as residuals of neighbouring "

@@ -228,25 +228,3 @@ def test_a_chained_guess_that_fails_falls_back_to_the_others(world, match_map):
     assert res.accepted and res.initial_guess == "graph"
     assert spy.calls[-2:] == [True, True], spy.calls
     assert res.extra["guesses"][CHAIN]["reason"] != "accepted"
-
-
-def test_refining_with_the_keyframe_scan_undoes_a_bent_query_map(world, match_map):
-    """The query map's far half is shifted 0.6 m sideways (odometry drift inside its window): the
-    map-to-map loop is pulled off; registering the keyframe's own scan (its view, unbent) from there
-    brings it back. Without a view, or with refinement off, the transform is the map's."""
-    T_true = make(rot_z(np.radians(5.0)), [1.0, 0.5, 0.0])
-    exact = local_map(world, T_true)
-    bent = exact.points.copy()
-    bent[bent[:, 0] > 5.0, 1] += 0.6
-    view = local_map(world, T_true, radius=20.0).points
-    guesses = initial_guesses(graph_guess(T_true, np.eye(4)))
-    plain = verifier_with(get_verifier().registration).verify(LocalMap(bent, view=view), match_map, guesses)
-    refining = verifier_with(get_verifier().registration, refine_with_view=True)
-    refined = refining.verify(LocalMap(bent, view=view), match_map, guesses)
-    no_view = refining.verify(LocalMap(bent), match_map, guesses)
-    assert plain.accepted and refined.accepted
-    e_plain, e_refined = pose_error(T_true, plain.T_match_query)[0], pose_error(T_true, refined.T_match_query)[0]
-    assert e_plain > 0.1 and e_refined < 0.5 * e_plain and e_refined < 0.05, (e_plain, e_refined)
-    assert pose_error(no_view.T_match_query, plain.T_match_query)[0] < 1e-3  # the same map-to-map registration
-    np.testing.assert_allclose(np.diag(refined.information), np.diag(plain.information), rtol=0.05)  # the map's weight
-    assert refined.extra["guesses"]["view"]["reason"] == "accepted"

@@ -43,10 +43,6 @@ class Verifier:
         by a whole repeat (0: off).
     require_converged: reject when small_gicp did not report convergence.
     stop_on_accept: stop trying guesses at the first one that passes every gate.
-    refine_with_view: an accepted loop is registered once more, the query keyframe's own scan
-        (`LocalMap.view`, not bent by the odometry's drift inside its window) against the match
-        map, from the accepted transform, final stage only; its transform replaces the map's when
-        it passes the same gates (its covariance stays the map's).
 
     The covariance (`covariance`, and its inverse as the result's `information`) is the one every
     later stage uses: the consistency gate, the group check and the pose graph's loop factor.
@@ -67,7 +63,6 @@ class Verifier:
         min_information_ratio: float,
         require_converged: bool = True,
         stop_on_accept: bool = True,
-        refine_with_view: bool = False,
         cache_size: int = 16,
     ):
         self.registration = registration
@@ -81,7 +76,6 @@ class Verifier:
         self.min_information_ratio = min_information_ratio
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
-        self.refine_with_view = refine_with_view
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
@@ -176,7 +170,8 @@ class Verifier:
             out, m, ok, reason = attempt(T_guess, coarse=not fine_first)
             if fine_first and not ok:
                 out, m, ok, reason = attempt(T_guess, coarse=True)
-            tried[name] = _summary(m, reason)
+            tried[name] = {"fitness": m.fitness, "rmse": m.rmse, "overlap": m.overlap,
+                           "structure_fitness": m.structure_fitness, "reason": reason}
             logger.debug("guess %s: fitness %.2f rmse %.3f overlap %.2f -> %s", name, m.fitness, m.rmse, m.overlap, reason)
             if best is None or (ok, out.converged, m.fitness) > (best[3], best[1].converged, best[2].fitness):
                 best = (name, out, m, ok, reason)
@@ -184,28 +179,14 @@ class Verifier:
                 break
         name, out, m, ok, reason = best
         info = self.information(out) if ok else np.zeros((6, 6))
-        T = out.T
-        if ok and self.refine_with_view and query_map.view is not None and len(query_map.view) >= n_min:
-            view = self.registration.prepare(query_map.view)
-            fine = self.registration.align_prepared(view, tgt, out.T, coarse=False)
-            mv = self.acceptance.metrics(transform_points(fine.T, view.points), target, view.normals @ fine.T[:3, :3].T)
-            refined, why = self._gate(fine, out.T, mv)
-            tried["view"] = _summary(mv, why)
-            T = fine.T if refined else T
         return VerificationResult(
-            accepted=ok, T_match_query=T, information=info, fitness=m.fitness, rmse=m.rmse,
+            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
                    "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
                    "translation_ratio": translation_conditioning(out.H),
                    "registration_covariance": registration_covariance(out)},
         )
-
-
-def _summary(m, reason: str) -> dict:
-    """What one registration attempt measured (`VerificationResult.extra["guesses"]`)."""
-    return {"fitness": m.fitness, "rmse": m.rmse, "overlap": m.overlap, "structure_fitness": m.structure_fitness,
-            "reason": reason}
 
 
 def translation_sigma(C: np.ndarray) -> float:
