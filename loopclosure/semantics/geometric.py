@@ -251,11 +251,10 @@ class GeometricSegmenter:
 def porosity(view: np.ndarray, queries: np.ndarray, gap: float = 0.1, azimuth_bins: int = 1024,
              elevation_deg: float = 0.45, rows: int | None = None) -> np.ndarray:
     """(K,) share of the beams beside each of queries (K,3) (or (K,) indices of view's points)
-    that went on: of the occupied cells
-    within `rows` above and below a query's cell, in the same column, of the range image of view
-    (N,3) (a single sweep seen from the origin, the sensor; any one range per elevation_deg x
-    360/azimuth_bins deg cell), those whose range is more than max(gap * r, 0.3 m) beyond the query's
-    r. A beam passed the point and went on: vegetation, fences and railings let beams through,
+    that went on: of the occupied cells within `rows` above and below a query's cell, in the same
+    column, of the range image of view (N,3) (a single sweep seen from the origin, the sensor; any
+    one range per elevation_deg x 360/azimuth_bins deg cell), those whose range is more than
+    max(gap * r, 0.3 m) beyond the query's r. A beam passed the point and went on: vegetation, fences and railings let beams through,
     walls stop them. Vertical neighbours only: along a wall at grazing incidence the range grows
     fast with azimuth, not with elevation. rows None: from the view's beam spacing (`beam_rows`;
     2 for a HDL-64E, 4 for a HDL-32E). Queries may be other points than the view's (a local map's,
