@@ -20,6 +20,11 @@ class LocalMap:
     labels: np.ndarray | None = None
     view: np.ndarray | None = None
 
+    def segmenter_view(self) -> np.ndarray:
+        """The `view` to segment the map with (`Segmenter.segment`): its keyframe's sweep, or an
+        empty one when it has none (a map is not one sweep: no porosity test)."""
+        return self.view if self.view is not None else np.zeros((0, 3), np.float32)
+
 
 @dataclass
 class LoopCandidate:

@@ -9,6 +9,8 @@ from loopclosure.semantics import (DYNAMIC, GROUND, OBJECT, STRUCTURE, UNKNOWN, 
 from slam.errors import ConfigError, DataError
 from slam.simulation import SimParams, simulate
 
+NO_VIEW = np.zeros((0, 3), np.float32)  # a cloud that is not one sweep, with no keyframe scan for it
+
 # One town block with every parking slot taken, so that parked cars stand beside the road.
 SCENE = SimParams(blocks_x=1, blocks_y=1, margin_trees=10, car_occupancy=1.0, parking_side_probability=1.0,
                   car_persistent_fraction=1.0)
@@ -96,7 +98,7 @@ def test_geometric_segmenter_on_a_local_map_without_a_sensor_pattern():
     car = u * [4.5, 1.8, 1.3] + [8.0, -5.0, -1.73 + 0.25 + 0.65]
     points = np.vstack([ground, wall, pole, car])
     truth = np.repeat([GROUND, STRUCTURE, OBJECT, DYNAMIC], [len(ground), len(wall), len(pole), len(car)])
-    pred = get_segmenter("geometric").segment(points)
+    pred = get_segmenter("geometric").segment(points, view=NO_VIEW)  # not one sweep: the ground shows through walls
     assert iou(truth, pred, GROUND) > 0.95
     assert np.mean(pred[truth == DYNAMIC] == DYNAMIC) > 0.8
     assert np.mean(pred[(truth == STRUCTURE) & (points[:, 2] > -1.4)] == STRUCTURE) > 0.9
@@ -114,10 +116,10 @@ def test_geometric_segmenter_tells_a_hedge_from_a_facade():
     is_facade = np.repeat([False, True, False], [len(ground), len(facade), len(hedge)])
     is_hedge = np.repeat([False, False, True], [len(ground), len(facade), len(hedge)])
     up = points[:, 2] > -1.4
-    flat_test = get_segmenter("geometric", wall_normal_z=0.3).segment(points)
+    flat_test = get_segmenter("geometric", wall_normal_z=0.3).segment(points, view=NO_VIEW)
     assert np.mean(flat_test[is_facade & up] == STRUCTURE) > 0.9
     assert np.mean(flat_test[is_hedge & up] == OBJECT) > 0.9
-    rules_only = get_segmenter("geometric").segment(points)  # the default: without the test
+    rules_only = get_segmenter("geometric").segment(points, view=NO_VIEW)  # the default: without the test
     assert np.mean(rules_only[is_hedge & up] == STRUCTURE) > 0.9
 
 
@@ -150,9 +152,9 @@ def _sweep_through_a_fence(beams: int, fov: tuple[float, float]) -> tuple[np.nda
 @pytest.mark.parametrize("beams, fov", [(64, (-24.8, 2.0)), (32, (-30.67, 10.67))])  # HDL-64E, HDL-32E
 def test_porosity_tells_a_fence_the_beams_pass_from_a_facade_that_stops_them(beams, fov):
     """A fence that half the beams pass through and a solid facade, both long and high: by their
-    rules both are walls; with the sweep as the view only the facade stays STRUCTURE (the beams
-    looked at above and below follow the sensor's beam spacing); without a view (a map with no
-    keyframe scan) there is no porosity test."""
+    rules both are walls; as one sweep (its own view, the default) only the facade stays
+    STRUCTURE (the beams looked at above and below follow the sensor's beam spacing); with an
+    empty view (a map with no keyframe scan) there is no porosity test."""
     from loopclosure.semantics.geometric import porosity
 
     points, is_fence, is_facade = _sweep_through_a_fence(beams, fov)
@@ -160,12 +162,13 @@ def test_porosity_tells_a_fence_the_beams_pass_from_a_facade_that_stops_them(bea
     assert share[is_fence].mean() > 0.3 and share[is_facade].mean() < 0.01
     up = points[:, 2] > -1.4
     seg = get_segmenter("geometric")
-    rules_only = seg.segment(points)
+    rules_only = seg.segment(points, view=NO_VIEW)
     assert np.mean(rules_only[is_fence & up] == STRUCTURE) > 0.9
-    tested = seg.segment(points, view=points)
+    tested = seg.segment(points)
     assert np.mean(tested[is_fence & up] == OBJECT) > 0.9
     assert np.mean(tested[is_facade & up] == STRUCTURE) > 0.9
-    off = get_segmenter("geometric", porous_share=None).segment(points, view=points)
+    assert np.array_equal(seg.segment(points, view=points.copy()), tested)  # the same sweep, passed as the view
+    off = get_segmenter("geometric", porous_share=None).segment(points)
     assert np.array_equal(off, rules_only)
 
 

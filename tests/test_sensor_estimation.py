@@ -88,7 +88,7 @@ def test_ground_plane_and_field_of_view_of_a_low_tilted_narrow_sensor(livox):
 
 def test_segmenter_estimates_the_sensor_and_finds_the_ground(livox):
     points, lab = livox
-    seg = GeometricSegmenter()
+    seg = GeometricSegmenter(porous_share=None)  # the wall rules alone: the estimates must get the hedge
     pred = seg.segment(points)
     assert abs(seg.state.height_m - 1.1) < 0.1 and seg.state.height_estimated
     assert seg.state.fov_deg[1] == pytest.approx(35.0, abs=2.0) and seg.state.fov_estimated
@@ -102,10 +102,11 @@ def test_segmenter_estimates_the_sensor_and_finds_the_ground(livox):
 
 def test_fixed_reference_constants_get_the_narrow_sensor_wrong(livox):
     """The reference values (1.73 m, +2 degrees, no levelling) on the same scene: the test above
-    needs the estimates."""
+    needs the estimates (for the wall rules; the porosity test, off here, would catch the hedge
+    the beams pass through whatever the sensor values)."""
     points, lab = livox
     seg = GeometricSegmenter(sensor_height_m=REFERENCE_HEIGHT_M, vertical_fov_deg=REFERENCE_FOV_DEG,
-                             level_tilt_deg=None)
+                             level_tilt_deg=None, porous_share=None)
     pred = seg.segment(points)
     high = points @ levelling_rotation(fit_ground_plane(points).normal).T[:, 2] > -1.1 + 0.5
     assert np.mean(pred[(lab == HEDGE) & high] == OBJECT) < 0.5

@@ -90,7 +90,8 @@ class PSEMatch:
 
     def attributes(self, local_map: LocalMap) -> np.ndarray:
         """(N,) attributes of the map's points from the configured source."""
-        return self._segmenter(self.segmenter_name).segment(local_map.points, local_map.labels, view=local_map.view)
+        return self._segmenter(self.segmenter_name).segment(local_map.points, local_map.labels,
+                                                            view=local_map.segmenter_view())
 
     def describe_grids(self, grids: np.ndarray) -> np.ndarray:
         """(B, dim) float32 descriptors of (B, 3, 2, n, n) grids."""

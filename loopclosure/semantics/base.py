@@ -14,8 +14,9 @@ class Segmenter(Protocol):
 
     points: (N,3) float metres, sensor frame (z up, sensor at the origin), a single scan or a
     keyframe's local map. labels: (N,) SemanticKITTI ids when the data has them, else None.
-    view: (M,3) the single sweep from the same origin (a scan: its points; a local map: its
-    keyframe's scan; `LocalMap.view`) or None. Returns (N,) uint8 attributes.
+    view: (M,3) the single sweep from the same origin (a local map: its keyframe's scan,
+    `LocalMap.segmenter_view`); None: the points are themselves one sweep (a scan); an empty
+    (0,3) array: no sweep is known. Returns (N,) uint8 attributes.
     """
 
     name: str

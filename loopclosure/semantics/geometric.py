@@ -18,7 +18,8 @@
    beam just above or below it in the view went on more than `porous_gap` of its range beyond it;
    walls stop beams, vegetation, fences and railings let them through. A column is porous when
    more than porous_share of its structure points' neighbouring beams went on (see `porosity`).
-   Without a view (a DOM map, a cloud from elsewhere) there is no porosity test.
+   `segment(points)` takes the points as one sweep (a scan); a map without a view (a DOM map)
+   passes an empty one (`LocalMap.segmenter_view`), and then there is no porosity test.
 Points more than 1 m below the ground are UNKNOWN.
 
 The sensor (loopclosure/semantics/sensor.py): its height above the ground (Patchwork++'s seeds,
@@ -89,9 +90,9 @@ class GeometricSegmenter:
     def segment(self, points: np.ndarray, labels: np.ndarray | None = None,
                 view: np.ndarray | None = None) -> np.ndarray:
         """Attributes (N,) of points (N,3) in the sensor frame; view: the single sweep (M,3) taken
-        from the same origin (a single scan: the points themselves; a local map: its keyframe's
-        scan) for the porosity test (None: no porosity test)."""
-        own_view = view is points
+        from the same origin for the porosity test (a local map: its keyframe's scan); None: the
+        points are one sweep themselves (a scan); empty (0,3): none is known, no porosity test."""
+        own_view = view is None or view is points
         points = np.ascontiguousarray(points, dtype=np.float32)
         view = points if own_view else view
         out = np.full(len(points), GROUND, dtype=np.uint8)
@@ -114,7 +115,7 @@ class GeometricSegmenter:
             out[above] = self._classify_above(points[above, 2], h[above], cells, grid, state.fov_deg[1])
             if self.wall_normal_z is not None:
                 self._unflat_walls(points[above], h[above], cells, grid, out[above], above, out)
-            if self.porous_share is not None and view is not None and len(view):
+            if self.porous_share is not None and len(view):
                 self._porous_columns(view, seen, ij, grid, out)
         return out
 

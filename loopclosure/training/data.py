@@ -48,7 +48,7 @@ def project_maps(maps: Sequence[LocalMap], segmenter: Segmenter, n: int, max_ran
     """(M, 3, 2, n, n) float16 grids of local maps, attributes from `segmenter`."""
     out = np.zeros((len(maps), 3, 2, n, n), dtype=np.float16)
     for k, m in enumerate(maps):
-        attributes = segmenter.segment(m.points, m.labels, view=m.view)
+        attributes = segmenter.segment(m.points, m.labels, view=m.segmenter_view())
         out[k] = spherical_projection(m.points, attributes, n=n, max_range=max_range, zoom=zoom)
         if progress is not None:
             progress(k + 1, len(maps))

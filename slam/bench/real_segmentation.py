@@ -56,7 +56,7 @@ def measure_with(make: Callable[[], Segmenter], seqs: list[Path]) -> tuple[dict,
             points = read_bin(f)[:, :3]
             truth = attributes_from_labels(read_labels(seq / "labels" / f"{f.stem}.label", len(points)))
             t = time.perf_counter()
-            pred = seg.segment(points, view=points)
+            pred = seg.segment(points)  # a scan: its own view
             times.append(time.perf_counter() - t)
             i, u = attribute_overlap(truth, pred)
             inter, union = inter + i, union + u

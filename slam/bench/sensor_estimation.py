@@ -68,7 +68,7 @@ def keyframes(root: Path, every: int) -> None:
             seg, shares, recall, false = _segmenter(mode), [], [], []
             heights, tops = [], []
             for c, plane in zip(clouds, planes):
-                pred = seg.segment(c, view=c)
+                pred = seg.segment(c)
                 shares.append(np.bincount(pred, minlength=5) / len(pred))
                 heights.append(seg.state.height_m)
                 tops.append(seg.state.fov_deg[1])

@@ -162,7 +162,7 @@ class RerunViewer:
             from loopclosure.semantics.base import get_segmenter
 
             self._segmenter = get_segmenter("geometric")
-        return self._segmenter.segment(local_map.points, None)
+        return self._segmenter.segment(local_map.points, None, view=local_map.segmenter_view())
 
     def _log_keyframe(self, kf, pipeline) -> None:
         points = kf.local_map.points
