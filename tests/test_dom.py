@@ -213,3 +213,31 @@ def test_dom_builder_gives_keyframe_maps_with_labels_back():
     attrs = attributes_from_labels(m.labels)
     assert set(np.unique(attrs)) <= {GROUND, STRUCTURE, DYNAMIC}
     assert np.mean(attrs == DYNAMIC) > 0.01  # the parked car is still there: it never moved
+
+
+def test_an_accumulated_map_carries_its_keyframes_own_scan_as_its_view():
+    """The view the segmenter's porosity test needs: the scan taken at the keyframe, in its frame,
+    not the merged window; a DOM map has none (an empty segmenter view: no test)."""
+    rng = np.random.default_rng(4)
+    builder = AccumulatedLocalMap(window_m=2.0, max_scans=10, voxel_size=0.3, max_range=60.0)
+    scans = []
+    for k in range(5):
+        T = np.eye(4)
+        T[0, 3] = 0.5 * k
+        scans.append(rng.uniform(-20, 20, (3000, 3)).astype(np.float32))
+        builder.add_scan(T, scans[-1], None)
+    T_kf = np.eye(4)
+    T_kf[0, 3] = 1.0  # the third scan, at 1 m of travel
+    m = builder.build(T_kf, 1.0)
+    assert len(m.points) > len(m.view)
+    kept = scans[2][(scans[2] ** 2).sum(1) < 60.0**2]
+    own = {tuple(p) for p in np.round(m.view, 3)}
+    assert own <= {tuple(p) for p in np.round(kept, 3)} and len(own) > 0.5 * len(kept)
+    dom = DomLocalMap(LocalMapConfig(kind="dom", window_m=2.0))
+    points, labels = cast(street_scene(None), rng)
+    for k in range(4):
+        T = np.eye(4)
+        T[0, 3] = 0.5 * k
+        dom.add_scan(T, points - T[:3, 3], labels, sigma=0.3)
+    d = dom.build(np.eye(4), 0.0)
+    assert d.view is None and d.segmenter_view().shape == (0, 3)
