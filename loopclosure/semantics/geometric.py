@@ -128,9 +128,10 @@ class GeometricSegmenter:
         s = np.flatnonzero(out == STRUCTURE)
         if len(s) == 0:
             return
-        block = grid.coarser(4).flat(ij[s] // 4)
+        columns = grid.coarser(4)
+        block = columns.flat(ij[s] // 4)
         sample = np.arange(0, len(s), max(1, len(s) // _POROUS_SAMPLES))  # a share needs no more
-        n = np.bincount(block[sample], minlength=grid.coarser(4).size ** 2)
+        n = np.bincount(block[sample], minlength=columns.size ** 2)
         queries = s[sample] if view is points else points[s[sample]]  # a scan is its own view
         porous = np.bincount(block[sample], weights=porosity(view, queries, self.porous_gap), minlength=len(n))
         out[s[porous[block] > self.porous_share * np.maximum(n[block], 1)]] = OBJECT
@@ -255,12 +256,13 @@ def porosity(view: np.ndarray, queries: np.ndarray, gap: float = 0.1, azimuth_bi
     that went on: of the occupied cells within `rows` above and below a query's cell, in the same
     column, of the range image of view (N,3) (a single sweep seen from the origin, the sensor; any
     one range per elevation_deg x 360/azimuth_bins deg cell), those whose range is more than
-    max(gap * r, 0.3 m) beyond the query's r. A beam passed the point and went on: vegetation, fences and railings let beams through,
-    walls stop them. Vertical neighbours only: along a wall at grazing incidence the range grows
-    fast with azimuth, not with elevation. rows None: from the view's beam spacing (`beam_rows`;
-    2 for a HDL-64E, 4 for a HDL-32E). Queries may be other points than the view's (a local map's,
-    in the frame of the keyframe whose scan is the view): a point another scan saw where the
-    view's beams passed is porous too."""
+    max(gap * r, 0.3 m) beyond the query's r. A beam passed the point and went on: vegetation,
+    fences and railings let beams through, walls stop them. Vertical neighbours only: along a
+    wall at grazing incidence the range grows fast with azimuth, not with elevation. rows None:
+    from the view's beam spacing (`beam_rows`; 2 for a HDL-64E, 4 for a HDL-32E). Queries may be
+    other points than the view's (a local map's, in the frame of the keyframe whose scan is the
+    view): a point another scan saw where the view's beams passed is porous too. The image's rows
+    are bins of sin(elevation), not of elevation as range_image.image_coordinates lays them out."""
     width = azimuth_bins
     row_v, col_v, r_v = _range_cells(view, width, elevation_deg)
     rows = beam_rows(row_v, col_v) if rows is None else rows

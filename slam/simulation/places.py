@@ -98,7 +98,7 @@ class PlaceWorld:
             scan = self.lidar.scan(scene, lambda t, T=T_scan: np.repeat(T[None], len(t), axis=0), 0.0, rng)
             chunks.append(geometry.transform_points(T_map_world @ T_scan, scan.points.astype(np.float64)))
             labels.append(scan.labels)
-        view = chunks[int(np.argmin(np.abs(np.asarray(self.offsets, dtype=float))))].astype(np.float32)
+        view = chunks[int(np.argmin(np.abs(self.offsets)))].astype(np.float32)
         points, lab = np.concatenate(chunks), np.concatenate(labels)
         near = np.einsum("ij,ij->i", points, points) < self.max_range**2
         points, lab, _ = geometry.voxel_downsample(points, self.voxel_size, lab, rows=near)
