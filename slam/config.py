@@ -191,6 +191,9 @@ class PseMatchConfig(Section):
     porous_share: float | None = Field(0.01, ge=0, le=1, description="geometric segmenter: a 2 m column of structure "
                                        "where more than this share of the keyframe scan's beams beside its points went "
                                        "on past them is not a wall but an object (vegetation, fences); None: off")
+    ground_roughness: float | None = Field(0.06, gt=0, description="geometric segmenter: in a 0.5 m column "
+                                           "whose ground-band points' heights spread more than this (m, standard "
+                                           "deviation) they are low vegetation, not ground; None: off")
 
 
 class PseMatchScConfig(Section):

@@ -123,6 +123,25 @@ def test_geometric_segmenter_tells_a_hedge_from_a_facade():
     assert np.mean(rules_only[is_hedge & up] == STRUCTURE) > 0.9
 
 
+def test_rough_ground_test_takes_low_bushes_out_of_the_ground():
+    """Low bushes (points scattered up to 0.3 m over a 4 x 4 m patch), which Patchwork++ takes for
+    ground, and a kerb (a 0.12 m step) on a flat road: with the rough-ground test (the default)
+    the bushes leave the ground, the road and the kerb stay; without it the bushes are ground."""
+    rng = np.random.default_rng(3)
+    road = np.column_stack([rng.uniform(-30, 30, (60_000, 2)), -1.73 + 0.01 * rng.standard_normal(60_000)])
+    kerb = road[:, 1] > 6.0
+    road[kerb, 2] += 0.12
+    bush = np.column_stack([rng.uniform(10, 14, 3000), rng.uniform(-14, -10, 3000), -1.73 + rng.uniform(0, 0.3, 3000)])
+    road = road[~((road[:, 0] > 10) & (road[:, 0] < 14) & (road[:, 1] > -14) & (road[:, 1] < -10))]  # under it
+    points = np.vstack([road, bush]).astype(np.float32)
+    is_bush = np.arange(len(points)) >= len(road)
+    tested = get_segmenter("geometric").segment(points, view=NO_VIEW)
+    assert np.mean(tested[is_bush] != GROUND) > 0.8
+    assert np.mean(tested[~is_bush] == GROUND) > 0.98
+    off = get_segmenter("geometric", ground_roughness=None).segment(points, view=NO_VIEW)
+    assert np.mean(off[is_bush] == GROUND) > 0.5
+
+
 def _sweep_through_a_fence(beams: int, fov: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One sweep of `beams` x 1024 from 1.73 m up: ground, a 4.5 m fence (a hedge, a screen) at
     x = 10 that every other beam passes through (to a wall 15 m behind it), a solid 6 m facade at

@@ -52,7 +52,8 @@ class PSEMatch:
     min_points: maps with fewer static points get an empty description (never matches).
     sensor_height_m, vertical_fov_deg (lowest, highest), level_tilt_deg: the sensor, for the geometric
         segmenter (None: estimated from the maps; loopclosure/semantics/sensor.py); wall_normal_z: its
-        wall-flatness test (None: off); porous_share: its porosity test (None: off).
+        wall-flatness test (None: off); porous_share: its porosity test (None: off); ground_roughness:
+        its rough-ground test (None: off).
     """
 
     name = "pse-match"
@@ -61,7 +62,8 @@ class PSEMatch:
     def __init__(self, weights: str = "default", segmenter: str = "geometric", threads: int | None = 1,
                  min_points: int = 100, sensor_height_m: float | None = None,
                  vertical_fov_deg: tuple[float, float] | None = None, level_tilt_deg: float | None = 5.0,
-                 wall_normal_z: float | None = None, porous_share: float | None = 0.01):
+                 wall_normal_z: float | None = None, porous_share: float | None = 0.01,
+                 ground_roughness: float | None = 0.06):
         import torch
 
         from loopclosure.model import load_model
@@ -78,7 +80,7 @@ class PSEMatch:
             raise ConfigError(f"vertical_fov_deg is (lowest, highest) elevation: got {tuple(vertical_fov_deg)}")
         self.geometric = {"sensor_height_m": sensor_height_m, "vertical_fov_deg": vertical_fov_deg,
                           "level_tilt_deg": level_tilt_deg, "wall_normal_z": wall_normal_z,
-                          "porous_share": porous_share}
+                          "porous_share": porous_share, "ground_roughness": ground_roughness}
         self._segmenters: dict[str, object] = {}
         self._segmenter(segmenter)  # fail early on unknown names or missing weights
         self.min_points = min_points

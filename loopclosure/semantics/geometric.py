@@ -1,7 +1,10 @@
 """The "geometric" segmenter: attributes of an unlabelled scan or local map from its shape alone.
 
 1. Ground: points less than `ground_band` m above the local ground (`GroundModel`: Patchwork++ on
-   a subsample, then a ground height per 1 m column).
+   a subsample, then a ground height per 1 m column), except in rough `cell` columns (on by
+   default, `ground_roughness`): where the heights of a column's ground-band points spread more
+   than that (standard deviation), they are low vegetation Patchwork++ took for ground, and join
+   the points above it. Roads, pavements and grass are flat within a few centimetres.
 2. The others go into `cell` x `cell` xy columns, each marked with the height bands above the
    ground that it holds. Connected columns holding points below 1.8 m are candidate objects;
    car-sized ones (see `_car_cells`) are DYNAMIC up to 1.8 m, so a crown over a parked car keeps
@@ -71,7 +74,8 @@ class GeometricSegmenter:
                  car_max_width: float = 3.5, structure_height: float = 4.0, structure_length: float = 4.0,
                  ceiling_margin: float = 0.35, wall_reach: float = 0.2, wall_high: float = 0.3,
                  ground_points: int = 15_000, align_step_deg: float = 5.0, wall_normal_z: float | None = None,
-                 porous_share: float | None = 0.01, porous_gap: float = 0.1):
+                 porous_share: float | None = 0.01, porous_gap: float = 0.1,
+                 ground_roughness: float | None = 0.06):
         self.sensor = SensorModel(sensor_height_m, vertical_fov_deg, window=sensor_window)
         self.level_tilt_deg = level_tilt_deg
         self.state: SensorState | None = None
@@ -80,6 +84,7 @@ class GeometricSegmenter:
         self.align_step_deg = align_step_deg
         self.wall_normal_z = wall_normal_z
         self.porous_share, self.porous_gap = porous_share, porous_gap
+        self.ground_roughness = ground_roughness
         self.car_length, self.car_max_width = car_length, car_max_width
         self.structure_height, self.structure_length = structure_height, structure_length
         self.wall_reach, self.wall_high = wall_reach, wall_high
@@ -109,6 +114,8 @@ class GeometricSegmenter:
         h = self.ground.height(points, ij // _GROUND_BLOCK, grid.coarser(_GROUND_BLOCK),
                                sensor_height=state.height_m)
         out[h < -1.0] = UNKNOWN
+        if self.ground_roughness is not None:
+            h = self._rough_ground(h, grid.flat(ij), grid.size)
         above = np.flatnonzero(h >= self.ground_band)
         if len(above):
             cells = grid.flat(ij[above])
@@ -118,6 +125,22 @@ class GeometricSegmenter:
             if self.porous_share is not None and len(view):
                 self._porous_columns(view, seen, ij, grid, out)
         return out
+
+    def _rough_ground(self, h: np.ndarray, cells: np.ndarray, size: int) -> np.ndarray:
+        """h (N,) with the ground-band points (-0.5 m <= h < ground_band) of rough columns (cells (N,)
+        of a size x size grid; at least 5 such points whose heights spread more than ground_roughness
+        m, standard deviation) lifted above the band: Patchwork++ takes low bushes and the foot of a
+        hedge for ground, and the column's ground height then runs through them; a road, a
+        pavement, grass are flat within a few centimetres of it."""
+        band = np.flatnonzero((h >= -0.5) & (h < self.ground_band))
+        c, hb = cells[band], h[band].astype(np.float64)
+        n = np.bincount(c, minlength=size * size)
+        mean = np.bincount(c, weights=hb, minlength=len(n)) / np.maximum(n, 1)
+        var = np.bincount(c, weights=hb * hb, minlength=len(n)) / np.maximum(n, 1) - mean * mean
+        rough = band[((n >= 5) & (var > self.ground_roughness ** 2))[c]]
+        h = h.copy()
+        h[rough] = np.maximum(h[rough], 0.0) + self.ground_band
+        return h
 
     def _porous_columns(self, view: np.ndarray, points: np.ndarray, ij: np.ndarray, grid: Grid,
                         out: np.ndarray) -> None:

@@ -8,8 +8,9 @@ estimates run over a sequence, as in a SLAM run). IoU is summed over all points,
 slam/bench/segmentation_iou.py does (UNKNOWN predictions count as wrong), for the sequences whose
 frames chose the geometric thresholds (`--tuned`; the wall-flatness threshold was chosen on them) and for the
 others, which no choice saw. Time is the median ms per scan on this process's threads.
-Rows: geometric (the default, with its porosity test: `porous_share` 0.01, chosen on the tuned
-sequences), geometric without the porosity test, geometric with the wall-flatness test too
+Rows: geometric (the default, with its porosity test, `porous_share` 0.01, and its rough-ground
+test, `ground_roughness` 0.06 m, both chosen on the tuned sequences), geometric without the
+rough-ground test, without either test, geometric with the wall-flatness test too
 (`wall_normal_z` 0.3, chosen on the tuned sequences), the learned range-image network (trained on
 synthetic scans only). Each scan is its own view (`Segmenter.segment`'s view).
 """
@@ -27,7 +28,8 @@ from loopclosure.semantics.base import Segmenter, get_segmenter
 from slam.datasets.kitti import read_bin, read_labels
 
 TUNED = ("00", "01", "02", "03", "04", "05")
-ROWS = {"geometric": ("geometric", {}), "geometric, no porosity test": ("geometric", {"porous_share": None}),
+ROWS = {"geometric": ("geometric", {}), "geometric, no rough-ground test": ("geometric", {"ground_roughness": None}),
+        "geometric, neither test": ("geometric", {"ground_roughness": None, "porous_share": None}),
         "geometric, wall test 0.3": ("geometric", {"wall_normal_z": 0.3}), "learned": ("learned", {})}
 
 
