@@ -256,3 +256,32 @@ def test_on_a_drive_positives_are_revisits_and_passes_mark_them():
     assert 1 not in miner.positives[0] and len(miner.positives[0]) > 0  # x=0: only the way back's x=0, 3, 6
     no_gap = TupleMiner(places.subset(np.arange(len(x))), 9.0, 20.0, np.random.default_rng(0))
     assert 1 in no_gap.positives[0]  # without the gap the next keyframe would be one
+
+
+def test_place_cache_keeps_each_maps_view_and_grids_follow_the_segmenter(tmp_path):
+    """A cached place world keeps each map's view (its centre scan, voxelised, in the map's frame),
+    so the geometric segmenter's porosity test runs on training maps as on SLAM's keyframe maps;
+    grids cached under one segmenter setting are not read back under another."""
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    from loopclosure.semantics.base import get_segmenter
+    from loopclosure.training.data import project_maps
+    from slam.simulation.places import read_place_cache
+    from slam.training.places import TINY_RECIPE, place_set, settings_tag, world_cache
+
+    path = world_cache(tmp_path, 1, replace(TINY_RECIPE, scan_offsets_m=(-4.0, 0.0, 4.0)))
+    maps = read_place_cache(path)[0]
+    assert len(maps) > 4 and all(m.view is not None and 100 < len(m.view) < len(m.points) for m in maps)
+    for m in maps[:4]:  # the centre scan lies on the map; as voxelised as the map is
+        assert np.percentile(cKDTree(m.points).query(m.view)[0], 95) < 0.3
+        assert len(np.unique(np.floor(m.view / 0.3), axis=0)) > 0.97 * len(m.view)  # centimetre rounding
+    seg = get_segmenter("geometric")
+    with_views = project_maps(maps[:4], seg, 16, 50.0, 2.0)
+    without = project_maps([LocalMap(m.points, m.labels) for m in maps[:4]], seg, 16, 50.0, 2.0)
+    assert not np.array_equal(with_views, without)
+    assert settings_tag(get_segmenter("geometric")) == settings_tag(seg)
+    assert settings_tag(get_segmenter("geometric", porous_share=None)) != settings_tag(seg)
+    place_set(path, "geometric", 16, 50.0, 2.0)
+    assert len(list(tmp_path.glob(f"*.geometric-{settings_tag(seg)}.n16.*.npy"))) == 1

@@ -111,8 +111,9 @@ def write_place_cache(path, seed: int, *, spacing_m: float = 4.0, passes: int = 
 
     Each pass has its own parked cars and noise; every map is taken at its place's arc length plus a
     uniform jitter of +-jitter_m and turned by a uniform random heading. Points are stored in
-    centimetres (int16) with their SemanticKITTI labels (uint8); `read_place_cache` reads them back.
-    The file is written once, at the end, atomically.
+    centimetres (int16) with their SemanticKITTI labels (uint8), and each map's view (its centre
+    scan, voxelised as the map is: what a SLAM keyframe map carries); `read_place_cache` reads them
+    back. The file is written once, at the end, atomically.
     """
     from pathlib import Path
 
@@ -121,15 +122,19 @@ def write_place_cache(path, seed: int, *, spacing_m: float = 4.0, passes: int = 
     places = world.choose_places(spacing_m)
     rng = np.random.default_rng([seed, 9])
     chunks, labels, xy, yaw, pass_ids, place_ids, sizes = [], [], [], [], [], [], []
+    views, view_sizes = [], []
     total, done = passes * len(places), 0
     for k in range(passes):
         scene = world.scene(world.pass_cars(k))
         for i, s in enumerate(places):
             turn = rng.uniform(0.0, 360.0)
             pm = world.local_map(scene, s + rng.uniform(-jitter_m, jitter_m), rng, turn)
-            chunks.append(np.clip(np.rint(pm.local_map.points * 100.0), -32767, 32767).astype(np.int16))
+            chunks.append(_centimetres(pm.local_map.points))
             labels.append(np.minimum(pm.local_map.labels & 0xFFFF, 255).astype(np.uint8))
             sizes.append(len(pm.local_map.points))
+            view = geometry.voxel_downsample(pm.local_map.view.astype(np.float64), world.voxel_size)[0]
+            views.append(_centimetres(view))
+            view_sizes.append(len(view))
             xy.append(pm.T_world_map[:2, 3])
             yaw.append(np.arctan2(pm.T_world_map[1, 0], pm.T_world_map[0, 0]))
             pass_ids.append(k)
@@ -141,15 +146,24 @@ def write_place_cache(path, seed: int, *, spacing_m: float = 4.0, passes: int = 
     np.savez(tmp, points=np.concatenate(chunks), labels=np.concatenate(labels),
              offsets=np.concatenate([[0], np.cumsum(sizes)]), xy=np.array(xy, np.float32),
              yaw=np.array(yaw, np.float32), pass_id=np.array(pass_ids, np.int16),
-             place_id=np.array(place_ids, np.int32), seed=seed)
+             place_id=np.array(place_ids, np.int32), seed=seed, view_points=np.concatenate(views),
+             view_offsets=np.concatenate([[0], np.cumsum(view_sizes)]))
     tmp.replace(path)
+
+
+def _centimetres(points: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(points * 100.0), -32767, 32767).astype(np.int16)
 
 
 def read_place_cache(path):
     """(maps, xy (M,2), yaw (M,), pass_id (M,), place_id (M,)) of a cache file; maps is a list of
-    LocalMap in metres with uint32 labels."""
+    LocalMap in metres with uint32 labels and their views (None in a cache written before views)."""
     with np.load(path) as z:
         pts, lab, off = z["points"], z["labels"], z["offsets"]
-        maps = [LocalMap(pts[a:b].astype(np.float32) / 100.0, lab[a:b].astype(np.uint32))
-                for a, b in zip(off[:-1], off[1:])]
+        views = [None] * (len(off) - 1)
+        if "view_points" in z:
+            vp, voff = z["view_points"], z["view_offsets"]
+            views = [vp[a:b].astype(np.float32) / 100.0 for a, b in zip(voff[:-1], voff[1:])]
+        maps = [LocalMap(pts[a:b].astype(np.float32) / 100.0, lab[a:b].astype(np.uint32), view)
+                for a, b, view in zip(off[:-1], off[1:], views)]
         return maps, z["xy"], z["yaw"], z["pass_id"], z["place_id"]

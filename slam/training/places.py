@@ -37,7 +37,7 @@ class WorldRecipe:
         import json
 
         blob = json.dumps([self.spacing_m, self.passes, self.azimuth_steps, list(self.scan_offsets_m),
-                           sorted(self.sim_overrides.items())])
+                           sorted(self.sim_overrides.items()), "views"])  # caches written since keep views
         return hashlib.sha1(blob.encode()).hexdigest()[:8]
 
 
@@ -67,7 +67,8 @@ def place_set(cache: Path, segmenter: str, grid: int, max_range: float, zoom: fl
     from slam.simulation.places import read_place_cache
 
     cache = Path(cache)
-    grids_path = cache.with_name(f"{cache.stem}.{segmenter}.n{grid}.z{zoom:g}.r{max_range:g}.npy")
+    seg = get_segmenter(segmenter)
+    grids_path = cache.with_name(f"{cache.stem}.{segmenter}-{settings_tag(seg)}.n{grid}.z{zoom:g}.r{max_range:g}.npy")
     try:
         maps, xy, _, pass_id, place_id = read_place_cache(cache)
     except (OSError, KeyError, ValueError) as e:
@@ -75,13 +76,24 @@ def place_set(cache: Path, segmenter: str, grid: int, max_range: float, zoom: fl
     if grids_path.exists():
         grids = np.load(grids_path)
     else:
-        seg = get_segmenter(segmenter)
         grids = project_maps(maps, seg, grid, max_range, zoom,
                              None if progress is None else (lambda d, n: progress(f"project {cache.stem}", d, n)))
         tmp = grids_path.with_name(grids_path.name + ".part.npy")
         np.save(tmp, grids)
         tmp.replace(grids_path)
     return PlaceSet(f"{cache.stem}:{segmenter}", grids, xy, pass_id, place_id)
+
+
+def settings_tag(segmenter) -> str:
+    """8 hex digits of a segmenter's settings (the constructor arguments it keeps as attributes of
+    the same name: thresholds, switches), so that grids cached under one setting are not read back
+    under another."""
+    import hashlib
+    import inspect
+
+    names = inspect.signature(type(segmenter).__init__).parameters
+    items = sorted((k, repr(getattr(segmenter, k))) for k in names if k != "self" and hasattr(segmenter, k))
+    return hashlib.sha1(repr((type(segmenter).__name__, items)).encode()).hexdigest()[:8]
 
 
 def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range: float, zoom: float,
