@@ -28,6 +28,8 @@ def test_geometric_segmenter_on_real_scans_finds_the_ground_and_the_wall_tests_h
     assert pooled(porous, tuned)[1] > pooled(plain, tuned)[1] + 0.1  # structure
     assert pooled(porous, tuned)[2] > pooled(plain, tuned)[2] + 0.2  # object
     assert pooled(porous, held).mean() > pooled(plain, held).mean() - 0.01
+    known = pooled(porous, names, ignore_unlabelled=True)  # SemanticKITTI's protocol: fewer points in each union
+    assert (known >= pooled(porous, names)).all() and known.mean() > pooled(porous, names).mean() + 0.005
     smooth, _ = measure("geometric", {"ground_roughness": None}, seqs)  # low bushes taken for ground
     assert pooled(porous, tuned)[0] > pooled(smooth, tuned)[0] + 0.015
     assert pooled(porous, tuned).mean() > pooled(smooth, tuned).mean() + 0.01
