@@ -5,7 +5,8 @@
 # It starts from the second stage's weights (runs/pse_match_refine/best.pt, which shipped before it):
 #   pse-slam train --config configs/train/pse_match_families.yaml --init runs/pse_match_refine/best.pt \
 #       --worlds 100-101,suburb:100-103 --single-scans 100,suburb:100-101 --segmenters geometric,labels \
-#       --val-world industrial:900 --out runs/pse_match_families --weights-out loopclosure/weights/pse_match.pt
+#       --val-world industrial:900 --out runs/pse_match_families
+# (shipped until 2026-12-21; stage 4, configs/train/pse_match_porous.yaml, starts from it)
 # 6 x 150 steps (4 min each) after 25 min of ray casting and projection: about 55 min on 2 busy CPU cores;
 # the best epoch was 2 (validation recall@1 0.757 at epoch 0 -> 0.787).
 seed: 2
