@@ -44,7 +44,7 @@ def sequences(root: Path) -> list[Path]:
     return seqs
 
 
-def measure(name: str, params: dict, seqs: list[Path]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], float]:
+def measure(name: str, params: dict, seqs: list[Path]) -> tuple[dict[str, tuple[np.ndarray, ...]], float]:
     """({sequence: (intersection (4,), union (4,), union without unlabelled truth (4,))}, median ms
     per scan) of one registered segmenter."""
     per_seq, ms, _ = measure_with(lambda: get_segmenter(name, **params), seqs)
