@@ -109,6 +109,7 @@ def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range:
     from slam import geometry
     from loopclosure.projection import spherical_projection
     from slam.datasets.kitti import KittiDataset
+    from slam.local_maps.builders import scan_subset
 
     seq = KittiDataset(Path(sequence_dir))
     gt = seq.gt_poses
@@ -131,7 +132,8 @@ def sequence_place_set(sequence_dir: Path, segmenter: str, grid: int, max_range:
         p, l = np.concatenate(pts), np.concatenate(lab)
         keep = np.einsum("ij,ij->i", p, p) < map_range**2
         p, l, _ = geometry.voxel_downsample(p[keep], voxel_size, l[keep])
-        view = seq[k].points if view is None else view  # the keyframe's own sweep
+        view = seq[k].points if view is None else view  # the keyframe's own sweep, reduced as SLAM's builder does
+        view = view[scan_subset(view, map_range, voxel_size)]
         attributes = seg.segment(p, l if has_labels else None, view=view)
         grids.append(spherical_projection(p, attributes, n=grid, max_range=max_range, zoom=zoom).astype(np.float16))
         xy.append(gt[k][:2, 3])
