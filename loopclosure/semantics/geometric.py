@@ -129,9 +129,9 @@ class GeometricSegmenter:
     def _rough_ground(self, h: np.ndarray, cells: np.ndarray, size: int) -> np.ndarray:
         """h (N,) with the ground-band points (-0.5 m <= h < ground_band) of rough columns (cells (N,)
         of the size x size grid of `cell` columns; at least 5 such points whose heights spread more
-        than ground_roughness m, standard deviation) lifted above the band: Patchwork++ takes low bushes and the foot of a
-        hedge for ground, and the column's ground height then runs through them; a road, a
-        pavement, grass are flat within a few centimetres of it."""
+        than ground_roughness m, standard deviation) lifted above the band: Patchwork++ takes low
+        bushes and the foot of a hedge for ground, and the column's ground height then runs through
+        them; a road, a pavement, grass are flat within a few centimetres of it."""
         band = np.flatnonzero((h >= -0.5) & (h < self.ground_band))
         c, hb = cells[band], h[band].astype(np.float64)
         n = np.bincount(c, minlength=size * size)
