@@ -290,6 +290,14 @@ class VerificationConfig(Section):
                                          "identical cars)")
     max_correction_m: float | None = Field(None, description="reject if ICP moved this far from its guess")
     max_correction_deg: float | None = None
+    view_refinement_m: float | None = Field(None, gt=0, description="after the maps' ICP passes every gate, "
+                                            "align the two keyframes' own sweeps from its result (GICP, final "
+                                            "gate); where that converges with view_min_fitness, take its pose if it "
+                                            "is within this (m) of the maps' pose, reject the loop if farther: local "
+                                            "maps are stretched where the odometry slips, the sweeps are not; "
+                                            "gates and covariance stay the maps' (None: off)")
+    view_min_fitness: float = Field(0.5, ge=0, le=1, description="share of the query sweep's points that must be "
+                                    "inliers of the view refinement")
 
 
 class PoseGraphConfig(Section):

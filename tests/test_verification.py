@@ -228,3 +228,29 @@ def test_a_chained_guess_that_fails_falls_back_to_the_others(world, match_map):
     assert res.accepted and res.initial_guess == "graph"
     assert spy.calls[-2:] == [True, True], spy.calls
     assert res.extra["guesses"][CHAIN]["reason"] != "accepted"
+
+
+def test_view_refinement_takes_the_sweeps_pose_over_a_stretched_maps(world):
+    """A local map merged at slipping odometry poses is off against its keyframe's own sweep (here
+    the whole query map by 0.5 m along x, its sweep exact): the maps' ICP measures the map's pose,
+    the view refinement the sweeps'. Sweeps farther than view_refinement_m from the maps' pose
+    reject the loop; maps without a sweep keep the maps' pose."""
+    T_true = make(rot_z(np.radians(8.0)), [2.0, 1.0, 0.0])  # T_match_query
+    slip = make(np.eye(3), [0.5, 0.0, 0.0])
+    sweep = lambda T: local_map(world, T, radius=30.0).points  # noqa: E731
+    match = LocalMap(points=local_map(world, np.eye(4)).points, view=sweep(np.eye(4)))
+    query = LocalMap(points=local_map(world, T_true @ slip).points, view=sweep(T_true))
+    guesses = initial_guesses(graph_guess(T_true, np.eye(4)))
+
+    def verify(query_map=query, **params):
+        return verifier_with(get_verifier().registration, **params).verify(query_map, match, guesses)
+
+    plain, refined = verify(), verify(view_refinement_m=1.0)
+    assert plain.accepted and refined.accepted
+    assert pose_error(T_true, plain.T_match_query)[0] > 0.4 and not plain.extra["view_refined"]
+    assert pose_error(T_true, refined.T_match_query)[0] < 0.05 and refined.extra["view_refined"]
+    np.testing.assert_allclose(np.diag(refined.information), np.diag(plain.information), rtol=0.05)  # the maps'
+    apart = verify(view_refinement_m=0.3)  # the sweeps are 0.5 m from the maps' pose
+    assert not apart.accepted and "sweeps" in apart.reason and not apart.information.any()
+    no_view = verify(LocalMap(points=query.points), view_refinement_m=1.0)
+    assert no_view.accepted and pose_error(T_true, no_view.T_match_query)[0] > 0.4

@@ -43,6 +43,14 @@ class Verifier:
         by a whole repeat (0: off).
     require_converged: reject when small_gicp did not report convergence.
     stop_on_accept: stop trying guesses at the first one that passes every gate.
+    view_refinement_m: after a guess passes every gate, GICP's final stage aligns the keyframes'
+        own sweeps (`LocalMap.view`) from its result. Where it converges with at least
+        view_min_fitness of the query sweep's points as inliers, the loop takes the sweeps' pose if
+        it lies within this (m) of the maps' pose, and is rejected if it lies farther (the two
+        disagree). A local map merges a window of scans at the odometry's poses, so an odometry
+        that slips along a row of cars stretches it, and the maps' pose is off by part of the
+        slip; the keyframes' sweeps are what the loop relates, with no odometry in them. The gates
+        and the covariance stay the maps' (None: off).
 
     The covariance (`covariance`, and its inverse as the result's `information`) is the one every
     later stage uses: the consistency gate, the group check and the pose graph's loop factor.
@@ -63,6 +71,8 @@ class Verifier:
         min_information_ratio: float,
         require_converged: bool = True,
         stop_on_accept: bool = True,
+        view_refinement_m: float | None = None,
+        view_min_fitness: float = 0.5,
         cache_size: int = 16,
     ):
         self.registration = registration
@@ -76,20 +86,24 @@ class Verifier:
         self.min_information_ratio = min_information_ratio
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
+        self.view_refinement_m, self.view_min_fitness = view_refinement_m, view_min_fitness
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
+        self._view_cache: OrderedDict[int, PreparedCloud] = OrderedDict()  # their sweeps (view_refinement_m)
         self.cache_size = cache_size
 
-    def _prepare(self, local_map: LocalMap, key: int | None) -> PreparedCloud:
-        if key is not None and key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        cloud = self.registration.prepare(local_map.points)
+    def _prepare(self, local_map: LocalMap, key: int | None, view: bool = False) -> PreparedCloud:
+        """The map's (view: its sweep's) prepared cloud, cached under key (maps and sweeps apart)."""
+        cache = self._view_cache if view else self._cache
+        if key is not None and key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        cloud = self.registration.prepare(local_map.view if view else local_map.points)
         if key is not None and self.cache_size > 0:
-            self._cache[key] = cloud
-            if len(self._cache) > self.cache_size:
-                self._cache.popitem(last=False)
+            cache[key] = cloud
+            if len(cache) > self.cache_size:
+                cache.popitem(last=False)
         return cloud
 
     def inflation(self, C: np.ndarray) -> float:
@@ -178,15 +192,38 @@ class Verifier:
             if ok and self.stop_on_accept:
                 break
         name, out, m, ok, reason = best
+        T, moved = self._refine_on_views(query_map, match_map, keys, out.T) if ok else (None, None)
+        if T is not None and moved >= self.view_refinement_m:
+            ok, reason, T = False, f"the keyframes' sweeps put it {moved:.2f} m from the maps' pose", None
         info = self.information(out) if ok else np.zeros((6, 6))
         return VerificationResult(
-            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
+            accepted=ok, T_match_query=out.T if T is None else T, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
                    "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
                    "translation_ratio": translation_conditioning(out.H),
-                   "registration_covariance": registration_covariance(out)},
+                   "registration_covariance": registration_covariance(out),
+                   "view_refined": T is not None},
         )
+
+    def _refine_on_views(self, query_map: LocalMap, match_map: LocalMap, keys: tuple[int, int] | None,
+                         T_maps: np.ndarray) -> tuple[np.ndarray | None, float | None]:
+        """(T_match_query from the keyframes' sweeps, started at the maps' T_maps; how far (m) it
+        is from T_maps), or (None, None) where refinement is off, a map has no sweep, or the
+        sweeps' registration does not converge with view_min_fitness inliers."""
+        if self.view_refinement_m is None or query_map.view is None or match_map.view is None:
+            return None, None
+        n_min = self.acceptance.min_points
+        if len(query_map.view) < n_min or len(match_map.view) < n_min:
+            return None, None
+        src = self._prepare(query_map, None if keys is None else keys[0], view=True)
+        tgt = self._prepare(match_map, None if keys is None else keys[1], view=True)
+        out = self.registration.align_prepared(src, tgt, T_maps, coarse=False)
+        moved, fitness = pose_error(T_maps, out.T)[0], out.num_inliers / max(len(src), 1)
+        held = out.converged and fitness >= self.view_min_fitness
+        logger.debug("view refinement of %s: converged %s, fitness %.2f, moved %.2f m", keys, out.converged,
+                     fitness, moved)
+        return (out.T, moved) if held else (None, None)
 
 
 def translation_sigma(C: np.ndarray) -> float:
