@@ -290,14 +290,13 @@ class VerificationConfig(Section):
                                          "identical cars)")
     max_correction_m: float | None = Field(None, description="reject if ICP moved this far from its guess")
     max_correction_deg: float | None = None
-    view_refinement_m: float | None = Field(None, gt=0, description="after the maps' ICP passes every gate, "
-                                            "align the two keyframes' own sweeps from its result (GICP, final "
-                                            "gate); where that converges with view_min_fitness, take its pose if it "
-                                            "is within this (m) of the maps' pose, reject the loop if farther: local "
-                                            "maps are stretched where the odometry slips, the sweeps are not; "
-                                            "gates and covariance stay the maps' (None: off)")
+    view_check_m: float | None = Field(1.0, gt=0, description="after the maps' ICP passes every gate, align the "
+                                       "two keyframes' own sweeps from its result (GICP, final gate); where that "
+                                       "converges with view_min_fitness, reject the loop if it lands farther than "
+                                       "this (m) from the maps' pose (local maps stretch where the odometry slips, "
+                                       "the sweeps do not; the loop keeps the maps' pose). None: no check")
     view_min_fitness: float = Field(0.5, ge=0, le=1, description="share of the query sweep's points that must be "
-                                    "inliers of the view refinement")
+                                    "inliers for the sweeps' check to count")
 
 
 class PoseGraphConfig(Section):

@@ -230,13 +230,13 @@ def test_a_chained_guess_that_fails_falls_back_to_the_others(world, match_map):
     assert res.extra["guesses"][CHAIN]["reason"] != "accepted"
 
 
-def test_view_refinement_takes_the_sweeps_pose_over_a_stretched_maps(world):
+def test_a_loop_whose_sweeps_disagree_with_its_maps_is_rejected(world):
     """A local map merged at slipping odometry poses is off against its keyframe's own sweep (here
-    the whole query map by 0.5 m along x, its sweep exact): the maps' ICP measures the map's pose,
-    the view refinement the sweeps'. Sweeps farther than view_refinement_m from the maps' pose
-    reject the loop; maps without a sweep keep the maps' pose."""
+    the whole query map by 0.6 m along x, its sweep exact): the maps' ICP measures the map's pose,
+    the sweeps put the query 0.6 m from it, beyond view_check_m: rejected. Within the bound, or
+    with maps that have no sweep, the loop keeps the maps' pose and its covariance."""
     T_true = make(rot_z(np.radians(8.0)), [2.0, 1.0, 0.0])  # T_match_query
-    slip = make(np.eye(3), [0.5, 0.0, 0.0])
+    slip = make(np.eye(3), [0.6, 0.0, 0.0])
     sweep = lambda T: local_map(world, T, radius=30.0).points  # noqa: E731
     match = LocalMap(points=local_map(world, np.eye(4)).points, view=sweep(np.eye(4)))
     query = LocalMap(points=local_map(world, T_true @ slip).points, view=sweep(T_true))
@@ -245,12 +245,12 @@ def test_view_refinement_takes_the_sweeps_pose_over_a_stretched_maps(world):
     def verify(query_map=query, **params):
         return verifier_with(get_verifier().registration, **params).verify(query_map, match, guesses)
 
-    plain, refined = verify(), verify(view_refinement_m=1.0)
-    assert plain.accepted and refined.accepted
-    assert pose_error(T_true, plain.T_match_query)[0] > 0.4 and not plain.extra["view_refined"]
-    assert pose_error(T_true, refined.T_match_query)[0] < 0.05 and refined.extra["view_refined"]
-    np.testing.assert_allclose(np.diag(refined.information), np.diag(plain.information), rtol=0.05)  # the maps'
-    apart = verify(view_refinement_m=0.3)  # the sweeps are 0.5 m from the maps' pose
+    apart = verify(view_check_m=0.4)
     assert not apart.accepted and "sweeps" in apart.reason and not apart.information.any()
-    no_view = verify(LocalMap(points=query.points), view_refinement_m=1.0)
-    assert no_view.accepted and pose_error(T_true, no_view.T_match_query)[0] > 0.4
+    assert apart.extra["sweeps_apart_m"] == pytest.approx(0.6, abs=0.05)
+    within, unchecked = verify(view_check_m=1.0), verify(view_check_m=None)
+    assert within.accepted and unchecked.accepted and unchecked.extra["sweeps_apart_m"] is None
+    np.testing.assert_allclose(within.T_match_query, unchecked.T_match_query, atol=1e-3)  # the maps' pose
+    assert pose_error(T_true, within.T_match_query)[0] > 0.5
+    no_view = verify(LocalMap(points=query.points), view_check_m=0.4)
+    assert no_view.accepted and no_view.extra["sweeps_apart_m"] is None

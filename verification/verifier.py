@@ -43,14 +43,15 @@ class Verifier:
         by a whole repeat (0: off).
     require_converged: reject when small_gicp did not report convergence.
     stop_on_accept: stop trying guesses at the first one that passes every gate.
-    view_refinement_m: after a guess passes every gate, GICP's final stage aligns the keyframes'
-        own sweeps (`LocalMap.view`) from its result. Where it converges with at least
-        view_min_fitness of the query sweep's points as inliers, the loop takes the sweeps' pose if
-        it lies within this (m) of the maps' pose, and is rejected if it lies farther (the two
-        disagree). A local map merges a window of scans at the odometry's poses, so an odometry
-        that slips along a row of cars stretches it, and the maps' pose is off by part of the
-        slip; the keyframes' sweeps are what the loop relates, with no odometry in them. The gates
-        and the covariance stay the maps' (None: off).
+    view_check_m: after a guess passes every gate, GICP's final stage aligns the keyframes' own
+        sweeps (`LocalMap.view`) from its result; where that converges with at least
+        view_min_fitness of the query sweep's points as inliers and lands farther than this (m)
+        from the maps' pose, the loop is rejected: two measurements of the same relative pose
+        disagree by what counts as a wrong loop. A local map merges a window of scans at the
+        odometry's poses, so an odometry that slips (along a row of parked cars) stretches it and
+        its pose is off by part of the slip; the sweeps hold no odometry. The loop keeps the
+        maps' pose (the sweeps' was measured worse where the maps are sound: docs/results.md 22).
+        None: no check.
 
     The covariance (`covariance`, and its inverse as the result's `information`) is the one every
     later stage uses: the consistency gate, the group check and the pose graph's loop factor.
@@ -69,10 +70,10 @@ class Verifier:
         max_correction_m: float | None,
         max_correction_deg: float | None,
         min_information_ratio: float,
+        view_check_m: float | None,
+        view_min_fitness: float,
         require_converged: bool = True,
         stop_on_accept: bool = True,
-        view_refinement_m: float | None = None,
-        view_min_fitness: float = 0.5,
         cache_size: int = 16,
     ):
         self.registration = registration
@@ -86,11 +87,11 @@ class Verifier:
         self.min_information_ratio = min_information_ratio
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
-        self.view_refinement_m, self.view_min_fitness = view_refinement_m, view_min_fitness
+        self.view_check_m, self.view_min_fitness = view_check_m, view_min_fitness
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
-        self._view_cache: OrderedDict[int, PreparedCloud] = OrderedDict()  # their sweeps (view_refinement_m)
+        self._view_cache: OrderedDict[int, PreparedCloud] = OrderedDict()  # their sweeps (view_check_m)
         self.cache_size = cache_size
 
     def _prepare(self, local_map: LocalMap, key: int | None, view: bool = False) -> PreparedCloud:
@@ -192,38 +193,37 @@ class Verifier:
             if ok and self.stop_on_accept:
                 break
         name, out, m, ok, reason = best
-        T, moved = self._refine_on_views(query_map, match_map, keys, out.T) if ok else (None, None)
-        if T is not None and moved >= self.view_refinement_m:
-            ok, reason, T = False, f"the keyframes' sweeps put it {moved:.2f} m from the maps' pose", None
+        apart = self._sweeps_apart(query_map, match_map, keys, out.T) if ok else None
+        if apart is not None and apart > self.view_check_m:
+            ok, reason = False, f"the keyframes' sweeps put it {apart:.2f} m from the maps' pose"
         info = self.information(out) if ok else np.zeros((6, 6))
         return VerificationResult(
-            accepted=ok, T_match_query=out.T if T is None else T, information=info, fitness=m.fitness, rmse=m.rmse,
+            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
                    "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
                    "translation_ratio": translation_conditioning(out.H),
                    "registration_covariance": registration_covariance(out),
-                   "view_refined": T is not None},
+                   "sweeps_apart_m": apart},
         )
 
-    def _refine_on_views(self, query_map: LocalMap, match_map: LocalMap, keys: tuple[int, int] | None,
-                         T_maps: np.ndarray) -> tuple[np.ndarray | None, float | None]:
-        """(T_match_query from the keyframes' sweeps, started at the maps' T_maps; how far (m) it
-        is from T_maps), or (None, None) where refinement is off, a map has no sweep, or the
-        sweeps' registration does not converge with view_min_fitness inliers."""
-        if self.view_refinement_m is None or query_map.view is None or match_map.view is None:
-            return None, None
+    def _sweeps_apart(self, query_map: LocalMap, match_map: LocalMap, keys: tuple[int, int] | None,
+                      T_maps: np.ndarray) -> float | None:
+        """How far (m) the keyframes' sweeps, aligned from the maps' T_maps (T_match_query), put the
+        query from T_maps; None where the check is off, a map has no sweep, or the sweeps'
+        registration does not converge with view_min_fitness inliers (no second opinion)."""
+        if self.view_check_m is None or query_map.view is None or match_map.view is None:
+            return None
         n_min = self.acceptance.min_points
         if len(query_map.view) < n_min or len(match_map.view) < n_min:
-            return None, None
+            return None
         src = self._prepare(query_map, None if keys is None else keys[0], view=True)
         tgt = self._prepare(match_map, None if keys is None else keys[1], view=True)
         out = self.registration.align_prepared(src, tgt, T_maps, coarse=False)
-        moved, fitness = pose_error(T_maps, out.T)[0], out.num_inliers / max(len(src), 1)
-        held = out.converged and fitness >= self.view_min_fitness
-        logger.debug("view refinement of %s: converged %s, fitness %.2f, moved %.2f m", keys, out.converged,
-                     fitness, moved)
-        return (out.T, moved) if held else (None, None)
+        apart, fitness = pose_error(T_maps, out.T)[0], out.num_inliers / max(len(src), 1)
+        logger.debug("sweeps of %s: converged %s, fitness %.2f, %.2f m from the maps' pose", keys, out.converged,
+                     fitness, apart)
+        return apart if out.converged and fitness >= self.view_min_fitness else None
 
 
 def translation_sigma(C: np.ndarray) -> float:
