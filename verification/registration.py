@@ -152,9 +152,9 @@ class Registration:
                 >= self.fine_first_fraction)
 
     def align_prepared(self, source: PreparedCloud, target: PreparedCloud, T_init: np.ndarray,
-                       coarse: bool = True) -> RegistrationOutput:
+                       coarse: bool = True, max_iterations: int | None = None) -> RegistrationOutput:
         """Align a prepared source onto a prepared target from T_init (T_target_source guess);
-        coarse=False runs the final stage alone."""
+        coarse=False runs the final stage alone; max_iterations per stage (None: the configured)."""
         import small_gicp
 
         T = np.asarray(T_init, dtype=np.float64)
@@ -173,7 +173,7 @@ class Registration:
             result = small_gicp.align(
                 tgt.cloud, src.cloud, tgt.tree, init_T_target_source=T,
                 registration_type=kind, max_correspondence_distance=gate,
-                num_threads=self.num_threads, max_iterations=self.max_iterations,
+                num_threads=self.num_threads, max_iterations=max_iterations or self.max_iterations,
             )
             T = np.asarray(result.T_target_source)
         logger.debug("registration: %d inliers, error %.3g, converged %s", result.num_inliers, result.error, result.converged)

@@ -17,6 +17,7 @@ from verification.registration import (  # registration_covariance: also this mo
 from verification.types import VerificationResult
 
 logger = logging.getLogger(__name__)
+_SWEEP_ITERATIONS = 4  # times the registration's iterations the sweeps' check may take
 
 
 class Verifier:
@@ -219,7 +220,9 @@ class Verifier:
             return None
         src = self._prepare(query_map, None if keys is None else keys[0], view=True)
         tgt = self._prepare(match_map, None if keys is None else keys[1], view=True)
-        out = self.registration.align_prepared(src, tgt, T_maps, coarse=False)
+        # until it settles: a sweep pair still sliding after the usual iterations is what the check is for
+        out = self.registration.align_prepared(src, tgt, T_maps, coarse=False,
+                                               max_iterations=_SWEEP_ITERATIONS * self.registration.max_iterations)
         apart, fitness = pose_error(T_maps, out.T)[0], out.num_inliers / max(len(src), 1)
         logger.debug("sweeps of %s: converged %s, fitness %.2f, %.2f m from the maps' pose", keys, out.converged,
                      fitness, apart)
