@@ -72,6 +72,7 @@ class DescriptorIndex:
         self._keys = np.zeros((0, 0), dtype=np.float32)
         self._sqnorms = np.zeros(0, dtype=np.float32)
         self._descriptions: list[Description] = []
+        self._position: dict[int, int] = {}  # keyframe id -> entry
         self._flat = None  # faiss.IndexFlatL2 holding entries [0, self._flat.ntotal)
 
     def __len__(self) -> int:
@@ -98,6 +99,7 @@ class DescriptorIndex:
         self._keys[i] = key
         self._sqnorms[i] = float(key @ key)
         self._descriptions.append(description)
+        self._position[int(keyframe_id)] = i
         self._n += 1
 
     def _grow(self, dim: int) -> None:
@@ -116,6 +118,10 @@ class DescriptorIndex:
     def descriptions(self) -> list[Description]:
         """Every stored description, in insertion order."""
         return list(self._descriptions)
+
+    def description(self, keyframe_id: int) -> Description:
+        """The stored description of keyframe `keyframe_id`."""
+        return self._descriptions[self._position[int(keyframe_id)]]
 
     def eligible(self, keyframe_id: int, stamp: float) -> np.ndarray:
         """(len,) bool: which stored entries a query by `keyframe_id` at `stamp` (s) may match."""

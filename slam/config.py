@@ -203,6 +203,11 @@ class PseMatchScConfig(Section):
     key: Literal["scan-context", "joint"] = Field(
         "scan-context", description="pse-match-sc: the key retrieval searches before re-ranking: scan-context = Scan "
                                     "Context's ring key; joint = PSE-Match's key and the ring key, each unit length")
+    bev_weight: float = Field(0.5, ge=0, description="pse-match-sc: weight of the bird's-eye-view check in the score "
+                              "of a ranked candidate (retrieval.csv, loops.csv: its distance + this * (1 - agreement); "
+                              "loopclosure/bev.py: the grids of the two maps' points above the ground, correlated at "
+                              "the best shift, the query turned by the yaw estimate); it neither re-ranks nor decides "
+                              "what is verified (max_descriptor_distance, on the distance); 0: off")
 
 
 class LoopClosureConfig(Section):

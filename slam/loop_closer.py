@@ -1,7 +1,9 @@
 """Loop closing for keyframes: describe, retrieve candidates, verify them with ICP."""
 from __future__ import annotations
 
+import dataclasses
 import logging
+
 import numpy as np
 
 from loopclosure.descriptors.base import get_descriptor
@@ -73,7 +75,15 @@ class LoopCloser:
             description = self.descriptor.describe(kf.local_map)
         with self.timer("retrieval"):
             candidates = self.index.query(kf.id, kf.stamp, description)
-        self._record_query(kf, candidates)
+        scores: dict[int, float] = {}
+
+        def score(cand: LoopCandidate) -> float:
+            if cand.match not in scores:
+                with self.timer("retrieval"):
+                    scores[cand.match] = self._score(description, cand)
+            return scores[cand.match]
+
+        self._record_query(kf, candidates, score)
         self.index.add(kf.id, kf.stamp, description)
         self.keyframes.append(kf)
         records = []
@@ -88,11 +98,22 @@ class LoopCloser:
             if not self._plausible(kf, self.keyframes[cand.match], graph_pose, same_frame):
                 self.implausible += 1
                 continue
-            rec = self._verify(kf, cand, graph_pose, same_frame)
+            rec = self._verify(kf, cand, score(cand), graph_pose, same_frame)
             records.append(rec)
             if rec.result.accepted and not rec.in_map:
                 self.last_loop = rec
         return records
+
+    def _score(self, description, cand: LoopCandidate) -> float:
+        """The candidate's score as the run reports it (retrieval.csv, loops.csv): its distance
+        after the descriptor's `rescore` where it has one (pse-match-sc's bird's-eye-view check),
+        else the distance. Which candidates are verified still goes by the ranking's distance
+        (max_descriptor_distance): a threshold on the rescored one lost true loops (docs/results.md
+        section 23)."""
+        rescore = getattr(self.descriptor, "rescore", None)
+        if rescore is None:
+            return cand.distance
+        return float(rescore(description, self.index.description(cand.match), cand.distance, cand.yaw))
 
     def _spaced_out(self, kf: Keyframe, match: Keyframe | None = None, graph_pose=None) -> bool:
         """Whether `kf` is nearer than `min_loop_spacing_m` of travel after the query of the latest
@@ -136,7 +157,7 @@ class LoopCloser:
         path = abs(kf.travelled - match.travelled) if match.id >= self.first_id else kf.travelled
         return gap <= self.config.max_drift_m + self.config.max_drift_fraction * path
 
-    def _verify(self, kf: Keyframe, cand: LoopCandidate, graph_pose, same_frame) -> LoopRecord:
+    def _verify(self, kf: Keyframe, cand: LoopCandidate, score: float, graph_pose, same_frame) -> LoopRecord:
         match = self.keyframes[cand.match]
         known = same_frame is None or same_frame(match.id)
         T_guess = graph_guess(graph_pose(kf.id), graph_pose(match.id)) if known else None
@@ -151,18 +172,19 @@ class LoopCloser:
         with self.timer("verification"):
             result = self.verifier.verify(kf.local_map, match.local_map, initial_guesses(T_guess, cand.yaw, chained),
                                           keys=(kf.id, match.id))
-        logger.debug("loop %d->%d d=%.3f: %s", kf.id, match.id, cand.distance, result.reason)
-        return LoopRecord(kf.id, match.id, kf.scan, match.scan, cand.distance, result,
+        logger.debug("loop %d->%d d=%.3f, score %.3f: %s", kf.id, match.id, cand.distance, score, result.reason)
+        return LoopRecord(kf.id, match.id, kf.scan, match.scan, score, result,
                           in_map=match.id < self.first_id)
 
-    def _record_query(self, kf: Keyframe, candidates: list[LoopCandidate]) -> None:
-        """Top-1 retrieval within this run (loop precision/recall needs one ground-truth frame)."""
+    def _record_query(self, kf: Keyframe, candidates: list[LoopCandidate], score) -> None:
+        """Top-1 retrieval within this run (loop precision/recall needs one ground-truth frame),
+        with its `score(candidate)`."""
         eligible = np.flatnonzero(self.index.eligible(kf.id, kf.stamp))
         eligible = eligible[eligible >= self.first_id]
         candidates = [c for c in candidates if c.match >= self.first_id]
         upto = self.keyframes[eligible[-1]].scan if eligible.size else -1
         if candidates:
             best = candidates[0]
-            self.queries.append(RetrievalRecord(kf.scan, self.keyframes[best.match].scan, best.distance, upto))
+            self.queries.append(RetrievalRecord(kf.scan, self.keyframes[best.match].scan, score(best), upto))
         elif upto >= 0:
             self.queries.append(RetrievalRecord(kf.scan, -1, float("inf"), upto))

@@ -55,3 +55,19 @@ def test_candidates_come_from_the_key_and_only_they_are_re_ranked():
     assert pairs == [(3, 1)]
     _, pairs = fused_retrieval(pse, sc, queries, scans, gt, 0.5, key_candidates(keys, queries, None))
     assert pairs == [(3, 2)]
+
+
+def test_rescoring_changes_the_top_1s_score_not_the_top_1():
+    """Two queries, one right (keyframe 3 back at keyframe 0), one wrong (keyframe 4 at x = 75,
+    nearest keyframe 1 at 25 m): at equal distances no threshold separates them (F1max 2/3); a
+    rescore that adds to the wrong one's distance keeps both top-1s and lifts F1max to 1."""
+    gt = _poses([(0, 0, 0), (50, 0, 0), (100, 0, 0), (0.5, 0, np.pi), (75, 0, 0)])
+    scans = np.arange(5)
+    queries = [(3, np.array([0, 1, 2])), (4, np.array([0, 1, 2]))]
+    pse = {3: np.array([0.3, 0.9, 0.9]), 4: np.array([0.9, 0.3, 0.9])}
+    sc = dict(pse)
+    pr, pairs = fused_retrieval(pse, sc, queries, scans, gt, 0.9)
+    added = {(3, 0): 0.05, (4, 1): 0.6}
+    pr2, pairs2 = fused_retrieval(pse, sc, queries, scans, gt, 0.9, rescore=lambda q, m, d: d + added[q, m])
+    assert pairs == pairs2 == [(3, 0), (4, 1)]
+    assert pr.f1_max < 0.7 and pr2.f1_max == 1.0

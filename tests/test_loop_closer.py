@@ -75,7 +75,7 @@ def test_the_chain_starts_from_the_graph_where_they_agree(closer, graph_off_m, s
     poses[60] = pose(5) @ lc.last_loop.result.T_match_query @ make(np.eye(3), [graph_off_m, 0.0, 0.0])
     poses[61] = poses[60] @ np.linalg.inv(pose(60)) @ pose(61)
     lc.verifier = rec = _Recorder()
-    lc._verify(kf, LoopCandidate(query=61, match=6, distance=0.1, yaw=None), poses.__getitem__, None)
+    lc._verify(kf, LoopCandidate(query=61, match=6, distance=0.1, yaw=None), 0.1, poses.__getitem__, None)
     name, T = rec.guesses[0]
     assert name == CHAIN
     want = graph_guess(poses[61], poses[6]) if starts_at_graph else lc._chained(kf, match, poses.__getitem__)
@@ -142,3 +142,31 @@ def test_a_candidate_seen_from_another_side_is_verified_within_the_spacing(close
     lc.config = lc.config.model_copy(update={"min_loop_spacing_turn_deg": 90.0})
     assert lc._spaced_out(kf[61], kf[8], poses.__getitem__)
     assert lc._spaced_out(kf[61])  # no candidate: spaced out as before
+
+
+def test_the_score_is_the_rescored_distance_and_verification_goes_by_the_distance(closer, monkeypatch):
+    """The descriptor's rescore gives the recorded top-1 and each verified candidate its score; what
+    is verified still goes by the ranking distance against max_distance: a candidate rescored over
+    it is verified, one whose distance is over it is not (nor rescored)."""
+    from loopclosure.types import LoopCandidate
+
+    lc, pose = closer
+    lc.config = lc.config.model_copy(update={"max_verifications": 3, "max_accepted": None})
+    lc.max_distance = 1.0
+    cands = [LoopCandidate(query=69, match=m, distance=d, yaw=0.0) for m, d in ((10, 0.5), (11, 0.6), (12, 1.1))]
+    extra = {10: 0.7, 11: 0.1, 12: 0.0}  # what each one's rescore adds
+    rescored, recorded = [], []
+    monkeypatch.setattr(lc.descriptor, "describe", lambda local_map: None)
+    monkeypatch.setattr(lc.descriptor, "rescore", lambda q, m, d, yaw: rescored.append(m) or d + extra[m], raising=False)
+    monkeypatch.setattr(lc.index, "query", lambda *a: list(cands))
+    monkeypatch.setattr(lc.index, "add", lambda *a, **k: None)
+    monkeypatch.setattr(lc.index, "description", lambda keyframe_id: keyframe_id)
+    monkeypatch.setattr(lc, "_record_query", lambda kf, c, score: recorded.append((c[0].match, score(c[0]))))
+    monkeypatch.setattr(lc, "_plausible", lambda *a: True)
+    lc.verifier = verifier = _Accepting()
+    kf = lc.keyframes.pop()
+    records = lc.process(kf, pose)
+    assert recorded == [(10, pytest.approx(1.2))]
+    assert [r.match for r in records] == [10, 11] and verifier.calls == 2
+    assert [r.distance for r in records] == [pytest.approx(1.2), pytest.approx(0.7)]
+    assert rescored == [10, 11]  # once each; 12 (distance over max_distance) never

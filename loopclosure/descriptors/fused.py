@@ -10,11 +10,22 @@ poor for the other lands between); Scan Context's share `sc_weight`. Both were c
 maps of SLAM runs of a world family no training saw (`python -m slam.bench.fusion`). Yaw: PSE-Match's
 azimuth-profile estimate, Scan Context's column shift when PSE-Match has none. Both stay invariant to
 the sensor's heading.
+
+`rescore` gives a ranked candidate its score: the distance plus a bird's-eye-view check
+(loopclosure/bev.py: the two places' grids of points above the ground, correlated at the best
+shift, with the query turned by the yaw estimate), `bev_weight` times (1 - their agreement). It
+changes the score, not the order (candidates stay ranked by `distance`, and the loop threshold
+`default_max_distance` applies to that): chosen on the keyframe maps of SLAM runs on a world of the
+industrial family, where as a score it separated true top-1 candidates from false ones better than
+the distance alone, as a ranking it put the right place first less often, and as a threshold for
+verification it lost true loops. Descriptions saved without its grid (sessions of earlier
+releases) keep their distance as the score.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from loopclosure import bev
 from loopclosure.descriptors.pse_match import PSEMatch
 from loopclosure.descriptors.scan_context import ScanContext
 from loopclosure.types import Description, LocalMap
@@ -31,31 +42,38 @@ KEYS = ("scan-context", "joint")
 class PseMatchScanContext:
     """pse_match, scan_context: the parameters of each (the config's loop_closure.pse_match and
     loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1);
-    key: the retrieval key, one of KEYS (see the module docstring)."""
+    key: the retrieval key, one of KEYS; bev_weight: the weight of the bird's-eye-view check in
+    `rescore` (0: off). See the module docstring."""
 
     name = "pse-match-sc"
-    default_max_distance = 1.0  # both parts divided by their own thresholds
+    default_max_distance = 1.0  # both parts divided by their own thresholds (the ranking's distance)
 
     def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.9,
-                 key: str = "scan-context"):
+                 key: str = "scan-context", bev_weight: float = 0.5):
         from slam.errors import ConfigError
 
         if not 0.0 <= sc_weight <= 1.0:
             raise ConfigError(f"pse-match-sc: sc_weight must be in [0, 1], got {sc_weight}")
+        if not bev_weight >= 0.0:
+            raise ConfigError(f"pse-match-sc: bev_weight must be >= 0, got {bev_weight}")
         if key not in KEYS:
             raise ConfigError(f"pse-match-sc: key must be one of {', '.join(KEYS)}, got {key!r}")
         self.pse = PSEMatch(**(pse_match or {}))
         self.sc = ScanContext(**(scan_context or {}))
         self.sc_weight = sc_weight
         self.key = key
+        self.bev_weight = float(bev_weight)
 
     def describe(self, local_map: LocalMap) -> Description:
         """vector: PSE-Match's then Scan Context's; extra: one flat float32 array (so sessions can
-        save it) of PSE-Match's azimuth profiles then the Scan Context matrix."""
+        save it) of PSE-Match's azimuth profiles, the Scan Context matrix, then (bev_weight > 0) the
+        map's bird's-eye-view grid (`bev.bev_grid`)."""
         p, s = self.pse.describe(local_map), self.sc.describe(local_map)
         vector = np.concatenate([p.vector, s.vector]).astype(np.float32)
-        extra = np.concatenate([np.asarray(p.extra, np.float32).ravel(), np.asarray(s.extra, np.float32).ravel()])
-        return Description(vector, self._key_of(vector), extra)
+        parts = [np.asarray(p.extra, np.float32).ravel(), np.asarray(s.extra, np.float32).ravel()]
+        if self.bev_weight > 0:
+            parts.append(bev.bev_grid(local_map.points).ravel())
+        return Description(vector, self._key_of(vector), np.concatenate(parts))
 
     def _key_of(self, vector: np.ndarray) -> np.ndarray:
         """The retrieval key `key` names, from a fused vector (PSE-Match's key is its vector, Scan
@@ -76,9 +94,17 @@ class PseMatchScanContext:
         dim, n = self.pse.cfg.dim, 2 * self.pse.cfg.grid
         extra = np.asarray(d.extra, np.float32)
         profiles = extra[:n].reshape(2, -1)
-        matrix = extra[n:].reshape(self.sc.num_rings, self.sc.num_sectors)
+        matrix = extra[n:n + self.sc.num_rings * self.sc.num_sectors].reshape(self.sc.num_rings, self.sc.num_sectors)
         return (Description(d.vector[:dim], d.vector[:dim], profiles),
                 Description(d.vector[dim:], d.vector[dim:], matrix))
+
+    def _grid(self, d: Description) -> np.ndarray | None:
+        """The bird's-eye-view grid inside a fused description, or None where it has none."""
+        start = 2 * self.pse.cfg.grid + self.sc.num_rings * self.sc.num_sectors
+        extra = np.asarray(d.extra, np.float32)
+        if extra.size != start + bev.SIZE * bev.SIZE:
+            return None
+        return extra[start:].reshape(bev.SIZE, bev.SIZE)
 
     def part_distances(self, query: Description, match: Description) -> tuple[float, float, float | None]:
         """(PSE-Match's distance, Scan Context's, each divided by its descriptor's threshold; the yaw)."""
@@ -92,3 +118,14 @@ class PseMatchScanContext:
         d_pse, d_sc, yaw = self.part_distances(query, match)
         w = self.sc_weight
         return float((1 - w) * d_pse + w * d_sc), yaw
+
+    def rescore(self, query: Description, match: Description, distance: float, yaw: float | None) -> float:
+        """A ranked candidate's score: its `distance` + bev_weight * (1 - the grids' `bev.agreement`
+        at the yaw estimate); `distance` itself when off, without a yaw or where a description has
+        no grid."""
+        if self.bev_weight == 0 or yaw is None:
+            return distance
+        q, m = self._grid(query), self._grid(match)
+        if q is None or m is None:
+            return distance
+        return float(distance + self.bev_weight * (1.0 - bev.agreement(q, m, yaw)))

@@ -1,7 +1,7 @@
 """pse-match-sc's retrieval key and Scan Context share, chosen on the keyframe maps a SLAM run built.
 
     python -m slam.bench.fusion RESULTS SESSION [--calib CALIB] [--weights 0,0.5,0.8,1]
-                                [--keys scan-context,joint,exhaustive] [--split]
+                                [--keys scan-context,joint,exhaustive] [--split] [--bev-weights 0,0.5,1]
 
 RESULTS is the folder of `pse-slam run ... --descriptor pse-match-sc` (its config.yaml,
 retrieval.csv and ground_truth_kitti.txt), SESSION the session the same run saved
@@ -14,7 +14,9 @@ the nearest is the top-1, as a run does: w = 0 is PSE-Match alone, w = 1 with th
 is Scan Context alone, its own search, on the same maps. Printed per key and w: the retrieval F1max
 of metrics.json's protocol (slam.evaluation.loops) and the share of queries with a true revisit
 whose top-1 is one (within TRUE_RADIUS_M); `--split` also splits that share by the revisit's
-direction (same: within 45 deg, reverse: over 135 deg).
+direction (same: within 45 deg, reverse: over 135 deg). `--bev-weights` adds a line per
+`bev_weight` with each top-1's distance rescored by the bird's-eye-view check, as the run's
+LoopCloser does (the top-1 does not change, its score does; loopclosure/bev.py).
 
 Ground truth is measured between sensor positions, as the run's metrics.json does: ground_truth_kitti.txt
 is in the dataset's ground-truth frame (KITTI: the left camera), so pass the sequence's calib.txt
@@ -55,16 +57,20 @@ def key_candidates(keys: np.ndarray, queries: list[tuple[int, np.ndarray]], num:
 
 
 def fused_retrieval(pse: dict, sc: dict, queries: list[tuple[int, np.ndarray]], scans: np.ndarray,
-                    gt: np.ndarray, w: float, candidates: dict | None = None) -> tuple[LoopPR, list[tuple[int, int]]]:
+                    gt: np.ndarray, w: float, candidates: dict | None = None,
+                    rescore=None) -> tuple[LoopPR, list[tuple[int, int]]]:
     """(precision/recall of the top-1s, [(query keyframe, top-1 keyframe)]) at Scan Context share w
     among each query's candidates (`key_candidates`; None: every eligible keyframe); scans (K,) the
-    keyframes' scan indices, gt the per-scan ground-truth sensor poses (N,4,4)."""
+    keyframes' scan indices, gt the per-scan ground-truth sensor poses (N,4,4). rescore(query,
+    top-1, distance) -> the top-1's final distance, as the run's LoopCloser gives it (None: the
+    distance itself)."""
     records, pairs = [], []
     for q, eligible in queries:
         c = np.arange(len(eligible)) if candidates is None else candidates[q]
         d = (1.0 - w) * pse[q][c] + w * sc[q][c]
         j = int(c[int(np.argmin(d))])
-        records.append(QueryRecord(int(scans[q]), int(scans[eligible[j]]), float(d.min()),
+        score = float(d.min()) if rescore is None else float(rescore(q, int(eligible[j]), float(d.min())))
+        records.append(QueryRecord(int(scans[q]), int(scans[eligible[j]]), score,
                                    has_eligible_positive(int(scans[q]), scans[eligible], gt)))
         pairs.append((q, int(eligible[j])))
     return loop_precision_recall(records, gt), pairs
@@ -100,6 +106,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--keys", default="scan-context,joint", help="retrieval keys to score (scan-context, joint, "
                    "exhaustive: every eligible keyframe re-ranked)")
     p.add_argument("--split", action="store_true", help="top-1 right per revisit direction as well")
+    p.add_argument("--bev-weights", default=None, help="also score the top-1 rescored by pse-match-sc's "
+                   "bird's-eye-view check at these bev_weight values (e.g. 0,0.25,0.5,1); grids from the "
+                   "descriptions, or the session's maps where they have none")
     args = p.parse_args(argv)
     session = load_session(args.session)
     config = load_config(args.results / "config.yaml")
@@ -126,6 +135,8 @@ def main(argv: list[str] | None = None) -> None:
             if len(eligible) and int(row["query"]) in of_scan:
                 queries.append((of_scan[int(row["query"])], eligible))
     pse, sc = part_distances(fused, session.descriptions, queries)
+    bev_weights = [float(x) for x in args.bev_weights.split(",")] if args.bev_weights else []
+    agreement = _bev_agreement(fused, session) if bev_weights else None
     direction = {q: revisit_direction(gt[scans[q]], gt[scans[e]]) for q, e in queries}
     print(f"{args.results}: {len(queries)} queries, {sum(d is not None for d in direction.values())} with a true revisit")
     for key in keys:
@@ -137,6 +148,32 @@ def main(argv: list[str] | None = None) -> None:
         for w in (float(x) for x in args.weights.split(",")):
             pr, pairs = fused_retrieval(pse, sc, queries, scans, gt, w, candidates)
             print(f"{key} key, sc share {w:.2f}: " + _summary(pr, pairs, scans, gt, direction, args.split), flush=True)
+            for b in bev_weights:
+                pr, pairs = fused_retrieval(pse, sc, queries, scans, gt, w, candidates,
+                                            rescore=lambda q, m, d, b=b: d + b * (1.0 - agreement(q, m)))
+                print(f"  + bev_weight {b:.2f}: " + _summary(pr, pairs, scans, gt, direction, args.split), flush=True)
+
+
+def _bev_agreement(fused, session):
+    """agreement(query keyframe, match keyframe) -> `bev.agreement` of their grids at the fused
+    yaw estimate, cached; grids from the descriptions, else from the session's keyframe maps."""
+    from loopclosure import bev
+
+    grids, cache = {}, {}
+
+    def grid(k: int) -> np.ndarray:
+        if k not in grids:
+            g = fused._grid(session.descriptions[k])
+            grids[k] = g if g is not None else bev.bev_grid(session.keyframes[k].local_map.points)
+        return grids[k]
+
+    def agreement(q: int, m: int) -> float:
+        if (q, m) not in cache:
+            yaw = fused.part_distances(session.descriptions[q], session.descriptions[m])[2]
+            cache[q, m] = bev.agreement(grid(q), grid(m), 0.0 if yaw is None else yaw)
+        return cache[q, m]
+
+    return agreement
 
 
 def _summary(pr: LoopPR, pairs: list[tuple[int, int]], scans: np.ndarray, gt: np.ndarray, direction: dict,
