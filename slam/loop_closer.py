@@ -1,9 +1,7 @@
 """Loop closing for keyframes: describe, retrieve candidates, verify them with ICP."""
 from __future__ import annotations
 
-import dataclasses
 import logging
-
 import numpy as np
 
 from loopclosure.descriptors.base import get_descriptor
