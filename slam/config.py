@@ -273,17 +273,19 @@ class VerificationConfig(Section):
     structure_max_normal_z: float = Field(0.7, gt=0, le=1, description="points with |normal z| below are structure")
     min_structure_fitness: float = Field(0.4, ge=0, le=1, description="fitness of walls/poles alone; ground aligns anywhere")
     min_points: int = Field(100, ge=1, description="maps with fewer points are rejected")
-    covariance_inflation: float = Field(700.0, gt=0, description="the loop's covariance is this times the "
+    covariance_inflation: float = Field(1222.0, gt=0, description="the loop's covariance is this times the "
                                         "covariance its ICP residuals give (residual variance per inlier times the "
                                         "inverse GICP Hessian, metres and radians), as residuals of neighbouring "
                                         "points are correlated, times (s / covariance_reference_m) ** "
                                         "covariance_inflation_exponent with s that covariance's translation sigma per "
                                         "axis; fitted so that loop errors match it (slam.bench.nees)")
-    covariance_inflation_exponent: float = Field(0.0, ge=0, description="how fast the inflation grows with the "
+    covariance_inflation_exponent: float = Field(1.03, ge=0, description="how fast the inflation grows with the "
                                                  "registration covariance's own translation sigma (a weaker "
                                                  "registration's errors grow faster than its residuals show); 0: one "
-                                                 "inflation for all. Fitted on towns 1 and 3: 2.86 with "
-                                                 "covariance_inflation 2150 (docs/results.md 13.1, off by default)")
+                                                 "inflation for all. 1.03 with covariance_inflation 1222: fitted on a "
+                                                 "town, a car park and a corridor world together (docs/results.md "
+                                                 "section 23); 2.86 with 2150 on towns alone (13.1) is too loose on "
+                                                 "the car park and the corridor")
     covariance_reference_m: float = Field(0.001, gt=0, description="the registration translation sigma (m) at "
                                           "which the inflation is covariance_inflation")
     covariance_floor_m: float = Field(0.005, ge=0, description="translation sigma (m) added per axis to the loop's "
