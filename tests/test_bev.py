@@ -7,41 +7,22 @@ import pytest
 from loopclosure import bev
 from loopclosure.types import Description, LocalMap
 from slam import geometry
+from test_scan_context import local_map, make_scene
 
 
-def _scene(seed: int, n_boxes: int = 25) -> np.ndarray:
-    """World points of a random place: a flat ground and box-shaped buildings, 1-8 m tall."""
-    rng = np.random.default_rng(seed)
-    ground = np.c_[rng.uniform(-60, 60, (20000, 2)), np.zeros(20000)]
-    boxes = []
-    for _ in range(n_boxes):
-        cx, cy = rng.uniform(-45, 45, 2)
-        sx, sy, h = rng.uniform(2, 10), rng.uniform(2, 10), rng.uniform(1, 8)
-        m = 1500
-        u, z = rng.uniform(-1, 1, m), rng.uniform(0, h, m)
-        side = rng.integers(4, size=m)
-        x = np.where(side < 2, u * sx, np.where(side == 2, sx, -sx))
-        y = np.where(side < 2, np.where(side == 0, sy, -sy), u * sy)
-        boxes.append(np.c_[cx + x, cy + y, z])
-    return np.vstack([ground, *boxes])
-
-
-def _seen_from(world: np.ndarray, T_world_sensor: np.ndarray) -> np.ndarray:
-    """The scene's points within 45 m of a sensor at T_world_sensor (1.7 m up), in its frame."""
-    T = T_world_sensor.copy()
-    T[2, 3] = 1.7
-    local = geometry.transform_points(geometry.inv(T), world)
-    return local[np.linalg.norm(local[:, :2], axis=1) < 45].astype(np.float32)
+def _seen(world: np.ndarray, T_world_sensor: np.ndarray) -> np.ndarray:
+    """The scene's points within 45 m of a sensor at T_world_sensor, in its frame (float32)."""
+    return local_map(world, T_world_sensor, radius=45.0).points.astype(np.float32)
 
 
 def test_agreement_finds_the_shift_and_the_turn_and_tells_places_apart():
     """The same place seen 5.8 m to the side and turned 0.7 rad agrees at its yaw (and at the yaw
     turned by 180 deg or 6 deg: the estimate's ambiguity and error are searched), far less at a
     wrong yaw, and another place does not agree."""
-    world = _scene(0)
-    match = _seen_from(world, np.eye(4))
+    world = make_scene(0)
+    match = _seen(world, np.eye(4))
     T_match_query = geometry.make(geometry.rot_z(0.7), [5.0, -3.0, 0.0])
-    query = _seen_from(world, T_match_query)
+    query = _seen(world, T_match_query)
     gm, gq = bev.bev_grid(match), bev.bev_grid(query)
     assert gm.shape == (bev.SIZE, bev.SIZE) and gm.max() > 0
     right = bev.agreement(gq, gm, 0.7)
@@ -49,7 +30,7 @@ def test_agreement_finds_the_shift_and_the_turn_and_tells_places_apart():
     assert bev.agreement(gq, gm, 0.7 + np.pi) == pytest.approx(right)
     assert bev.agreement(gq, gm, 0.7 + np.radians(6.0)) == pytest.approx(right)  # 6 deg off: searched
     assert bev.agreement(gq, gm, 0.7 + 1.2) < right - 0.25
-    other = bev.bev_grid(_seen_from(_scene(1), np.eye(4)))
+    other = bev.bev_grid(_seen(make_scene(1), np.eye(4)))
     assert bev.agreement(other, gm, 0.0) < right - 0.25
     assert bev.agreement(np.zeros_like(gm), gm, 0.0) == 0.0  # nothing above the ground: no opinion
 
@@ -59,11 +40,11 @@ def test_rescore_adds_the_bev_term_only_where_it_can():
     the same distance with bev_weight 0, without a yaw, or for a description saved without its grid."""
     from loopclosure.descriptors.base import get_descriptor
 
-    world = _scene(2)
+    world = make_scene(2)
     fused = get_descriptor("pse-match-sc")
-    dm = fused.describe(LocalMap(_seen_from(world, np.eye(4))))
-    dq = fused.describe(LocalMap(_seen_from(world, geometry.make(geometry.rot_z(2.0), [4.0, 2.0, 0.0]))))
-    do = fused.describe(LocalMap(_seen_from(_scene(3), np.eye(4))))
+    dm = fused.describe(LocalMap(_seen(world, np.eye(4))))
+    dq = fused.describe(LocalMap(_seen(world, geometry.make(geometry.rot_z(2.0), [4.0, 2.0, 0.0]))))
+    do = fused.describe(LocalMap(_seen(make_scene(3), np.eye(4))))
     same = fused.rescore(dq, dm, 0.4, 2.0)
     assert 0.4 <= same < 0.4 + fused.bev_weight * 0.5
     assert fused.rescore(dq, do, 0.4, 2.0) > same + 0.1
@@ -73,4 +54,4 @@ def test_rescore_adds_the_bev_term_only_where_it_can():
     np.testing.assert_allclose(fused.distance(dq, old), fused.distance(dq, dm))  # distance ignores the grid
     off = get_descriptor("pse-match-sc", bev_weight=0.0)
     assert off.rescore(dq, dm, 0.4, 2.0) == 0.4
-    assert off.describe(LocalMap(_seen_from(world, np.eye(4)))).extra.size == dm.extra.size - bev.SIZE * bev.SIZE
+    assert off.describe(LocalMap(_seen(world, np.eye(4)))).extra.size == dm.extra.size - bev.SIZE * bev.SIZE
