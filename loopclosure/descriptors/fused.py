@@ -98,7 +98,7 @@ class PseMatchScanContext:
         return (Description(d.vector[:dim], d.vector[:dim], profiles),
                 Description(d.vector[dim:], d.vector[dim:], matrix))
 
-    def _grid(self, d: Description) -> np.ndarray | None:
+    def grid(self, d: Description) -> np.ndarray | None:
         """The bird's-eye-view grid inside a fused description, or None where it has none."""
         start = 2 * self.pse.cfg.grid + self.sc.num_rings * self.sc.num_sectors
         extra = np.asarray(d.extra, np.float32)
@@ -125,7 +125,7 @@ class PseMatchScanContext:
         no grid."""
         if self.bev_weight == 0 or yaw is None:
             return distance
-        q, m = self._grid(query), self._grid(match)
+        q, m = self.grid(query), self.grid(match)
         if q is None or m is None:
             return distance
         return float(distance + self.bev_weight * (1.0 - bev.agreement(q, m, yaw)))

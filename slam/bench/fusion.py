@@ -163,7 +163,7 @@ def _bev_agreement(fused, session):
 
     def grid(k: int) -> np.ndarray:
         if k not in grids:
-            g = fused._grid(session.descriptions[k])
+            g = fused.grid(session.descriptions[k])
             grids[k] = g if g is not None else bev.bev_grid(session.keyframes[k].local_map.points)
         return grids[k]
 
