@@ -254,3 +254,51 @@ def test_a_loop_whose_sweeps_disagree_with_its_maps_is_rejected(world):
     assert pose_error(T_true, within.T_match_query)[0] > 0.5
     no_view = verify(LocalMap(points=query.points), view_check_m=0.4)
     assert no_view.accepted and no_view.extra["sweeps_apart_m"] is None
+
+
+def test_a_loop_whose_sweeps_turn_it_from_its_maps_is_rejected(world):
+    """A map bent by an odometry that slips in heading: here the whole query map is turned 3 deg
+    about its keyframe, its sweep exact. The sweeps turn the query ~3 deg from the maps' pose:
+    beyond view_check_deg, rejected (with the translation check off, the rotation alone decides);
+    within it, or with the rotation check off, accepted at the maps' pose."""
+    T_true = make(rot_z(np.radians(-6.0)), [1.5, -1.0, 0.0])  # T_match_query
+    bend = make(rot_z(np.radians(3.0)), [0.0, 0.0, 0.0])
+    sweep = lambda T: local_map(world, T, radius=30.0).points  # noqa: E731
+    match = LocalMap(points=local_map(world, np.eye(4)).points, view=sweep(np.eye(4)))
+    query = LocalMap(points=local_map(world, T_true @ bend).points, view=sweep(T_true))
+    guesses = initial_guesses(graph_guess(T_true, np.eye(4)))
+
+    def verify(**params):
+        return verifier_with(get_verifier().registration, **params).verify(query, match, guesses)
+
+    turned = verify(view_check_m=None, view_check_deg=1.5)
+    assert not turned.accepted and "turn" in turned.reason and not turned.information.any()
+    assert turned.extra["sweeps_apart_deg"] == pytest.approx(3.0, abs=0.5)
+    for params in ({"view_check_deg": 5.0}, {"view_check_deg": None}):
+        ok = verify(view_check_m=1.0, **params)
+        assert ok.accepted, (params, ok.reason)
+        assert pose_error(T_true, ok.T_match_query)[1] > 2.0  # the maps' pose, turned with the map
+
+
+def test_the_sweeps_disagreement_widens_the_loop_covariance_along_it(world):
+    """view_covariance: a query map slipped 0.6 m along x, its sweep exact; the maps' and the
+    sweeps' poses differ by ~0.6 m along x, so the loop's covariance gains ~0.36 m^2 there (its
+    x sigma reaches the slip) and nearly nothing across it. Off, or without sweeps: unchanged."""
+    T_true = make(rot_z(np.radians(8.0)), [2.0, 1.0, 0.0])
+    slip = make(np.eye(3), [0.6, 0.0, 0.0])
+    sweep = lambda T: local_map(world, T, radius=30.0).points  # noqa: E731
+    match = LocalMap(points=local_map(world, np.eye(4)).points, view=sweep(np.eye(4)))
+    query = LocalMap(points=local_map(world, T_true @ slip).points, view=sweep(T_true))
+    guesses = initial_guesses(graph_guess(T_true, np.eye(4)))
+
+    def covariance(query_map=query, **params):
+        res = verifier_with(get_verifier().registration, view_check_m=None, **params).verify(query_map, match, guesses)
+        assert res.accepted, res.reason
+        return np.linalg.inv(res.information)
+
+    plain, widened = covariance(), covariance(view_covariance=True)
+    added = widened - plain
+    assert added[3, 3] == pytest.approx(0.36, rel=0.2)  # x: the slip, in the match frame's query axes
+    assert abs(added[4, 4]) < 0.02 and abs(added[5, 5]) < 0.02
+    assert np.sqrt(widened[3, 3]) > 0.5 > np.sqrt(plain[3, 3])
+    np.testing.assert_allclose(covariance(LocalMap(points=query.points), view_covariance=True), plain, rtol=1e-6)

@@ -83,8 +83,7 @@ class LoopError:
 
 def se3_error(T_measured: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     """(6,) Log(T_measured^-1 T_true), rotation first (GTSAM's Pose3 tangent order)."""
-    omega, v = geometry.se3_log(geometry.inv(T_measured) @ T_true)
-    return np.r_[omega, v]
+    return geometry.tangent(T_measured, T_true)
 
 
 def run_config(results: Path) -> dict:
