@@ -310,6 +310,11 @@ class VerificationConfig(Section):
     view_covariance: bool = Field(False, description="add the outer product of the sweeps' disagreement with the "
                                   "maps' pose (their tangent, where the sweeps converge) to the loop's covariance: the "
                                   "loop is at least that uncertain along it, in the gate, the group check and the graph")
+    view_pose_chi2: float | None = Field(None, ge=0, description="the loop takes the sweeps' pose (keeping the maps' "
+                                         "covariance) where the two poses differ beyond both registrations' "
+                                         "covariances together: chi2 (6 dof) of their tangent above this (0: always "
+                                         "where the sweeps converge). The sweeps hold no odometry, but less of the "
+                                         "place. None: the maps' pose")
 
 
 class PoseGraphConfig(Section):

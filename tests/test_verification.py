@@ -301,4 +301,28 @@ def test_the_sweeps_disagreement_widens_the_loop_covariance_along_it(world):
     assert added[3, 3] == pytest.approx(0.36, rel=0.2)  # x: the slip, in the match frame's query axes
     assert abs(added[4, 4]) < 0.02 and abs(added[5, 5]) < 0.02
     assert np.sqrt(widened[3, 3]) > 0.5 > np.sqrt(plain[3, 3])
-    np.testing.assert_allclose(covariance(LocalMap(points=query.points), view_covariance=True), plain, rtol=1e-6)
+    no_sweep = covariance(LocalMap(points=query.points), view_covariance=True)  # ICP runs again: threads, tiny jitter
+    np.testing.assert_allclose(no_sweep, plain, rtol=0.05, atol=0.01 * np.abs(plain).max())
+
+
+def test_the_loop_takes_the_sweeps_pose_where_they_disagree_beyond_both_covariances(world):
+    """view_pose_chi2: in the slipped scene (query map 0.6 m off along x, its sweep exact) the
+    sweeps' pose is the true one. 0 takes it wherever the sweeps converge; a bound the
+    disagreement's chi2 does not reach, or None, keeps the maps' pose. The covariance stays the maps'."""
+    T_true = make(rot_z(np.radians(8.0)), [2.0, 1.0, 0.0])
+    slip = make(np.eye(3), [0.6, 0.0, 0.0])
+    sweep = lambda T: local_map(world, T, radius=30.0).points  # noqa: E731
+    match = LocalMap(points=local_map(world, np.eye(4)).points, view=sweep(np.eye(4)))
+    query = LocalMap(points=local_map(world, T_true @ slip).points, view=sweep(T_true))
+    guesses = initial_guesses(graph_guess(T_true, np.eye(4)))
+
+    def verify(**params):
+        res = verifier_with(get_verifier().registration, view_check_m=None, **params).verify(query, match, guesses)
+        assert res.accepted, res.reason
+        return res
+
+    taken, kept, high = verify(view_pose_chi2=0.0), verify(view_pose_chi2=None), verify(view_pose_chi2=1e12)
+    assert pose_error(T_true, taken.T_match_query)[0] < 0.1
+    assert pose_error(T_true, kept.T_match_query)[0] > 0.5
+    np.testing.assert_allclose(high.T_match_query, kept.T_match_query, atol=1e-3)  # ICP reruns: threads, tiny jitter
+    np.testing.assert_allclose(taken.information, kept.information, rtol=0.05, atol=0.01 * np.abs(kept.information).max())

@@ -78,6 +78,7 @@ class Verifier:
         view_min_fitness: float,
         view_check_deg: float | None = None,
         view_covariance: bool = False,
+        view_pose_chi2: float | None = None,
         require_converged: bool = True,
         stop_on_accept: bool = True,
         cache_size: int = 16,
@@ -94,7 +95,7 @@ class Verifier:
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
         self.view_check_m, self.view_min_fitness, self.view_check_deg = view_check_m, view_min_fitness, view_check_deg
-        self.view_covariance = view_covariance
+        self.view_covariance, self.view_pose_chi2 = view_covariance, view_pose_chi2
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
@@ -205,7 +206,8 @@ class Verifier:
             if ok and self.stop_on_accept:
                 break
         name, out, m, ok, reason = best
-        T_sweeps = self._sweeps(query_map, match_map, keys, out.T) if ok else None
+        sweeps = self._sweeps(query_map, match_map, keys, out.T) if ok else None
+        T_sweeps = None if sweeps is None else sweeps.T
         apart = None if T_sweeps is None else pose_error(out.T, T_sweeps)
         if apart is not None and self.view_check_m is not None and apart[0] > self.view_check_m:
             ok, reason = False, f"the keyframes' sweeps put it {apart[0]:.2f} m from the maps' pose"
@@ -213,8 +215,9 @@ class Verifier:
             ok, reason = False, f"the keyframes' sweeps turn it {apart[1]:.2f} deg from the maps' pose"
         disagreement = None if T_sweeps is None or not self.view_covariance else tangent(out.T, T_sweeps)
         info = self.information(out, disagreement) if ok else np.zeros((6, 6))
+        T_loop = T_sweeps if ok and sweeps is not None and self._sweeps_win(out, sweeps, keys) else out.T
         return VerificationResult(
-            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
+            accepted=ok, T_match_query=T_loop, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
                    "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
@@ -225,11 +228,12 @@ class Verifier:
         )
 
     def _sweeps(self, query_map: LocalMap, match_map: LocalMap, keys: tuple[int, int] | None,
-                T_maps: np.ndarray) -> np.ndarray | None:
-        """T_match_query of the keyframes' sweeps, aligned from the maps' T_maps; None where the
+                T_maps: np.ndarray) -> RegistrationOutput | None:
+        """The keyframes' sweeps' registration (T_match_query), from the maps' T_maps; None where the
         sweeps' checks and covariance are all off, a map has no sweep, or the sweeps' registration
         does not converge with view_min_fitness inliers (no second opinion)."""
-        if self.view_check_m is None and self.view_check_deg is None and not self.view_covariance:
+        if self.view_check_m is None and self.view_check_deg is None and not self.view_covariance \
+                and self.view_pose_chi2 is None:
             return None
         if query_map.view is None or match_map.view is None:
             return None
@@ -244,7 +248,20 @@ class Verifier:
         fitness = out.num_inliers / max(len(src), 1)
         logger.debug("sweeps of %s: converged %s, fitness %.2f, %.2f m / %.2f deg from the maps' pose", keys,
                      out.converged, fitness, *pose_error(T_maps, out.T))
-        return out.T if out.converged and fitness >= self.view_min_fitness else None
+        return out if out.converged and fitness >= self.view_min_fitness else None
+
+    def _sweeps_win(self, maps: RegistrationOutput, sweeps: RegistrationOutput, keys) -> bool:
+        """Whether the loop takes the sweeps' pose (view_pose_chi2): their tangent from the maps'
+        pose is beyond both registrations' covariances together (chi2 above the bound; 0: always)."""
+        if self.view_pose_chi2 is None:
+            return False
+        C_maps, C_sweeps = self.covariance(maps), self.covariance(sweeps)
+        if C_maps is None or C_sweeps is None:
+            return False
+        d = tangent(maps.T, sweeps.T)
+        chi2 = float(d @ np.linalg.solve(C_maps + C_sweeps, d))
+        logger.debug("sweeps of %s: chi2 %.1f against the maps' pose", keys, chi2)
+        return chi2 > self.view_pose_chi2
 
 
 def translation_sigma(C: np.ndarray) -> float:
