@@ -304,17 +304,6 @@ class VerificationConfig(Section):
                                        "the sweeps do not; the loop keeps the maps' pose). None: no check")
     view_min_fitness: float = Field(0.5, ge=0, le=1, description="share of the query sweep's points that must be "
                                     "inliers for the sweeps' check to count")
-    view_check_deg: float | None = Field(None, gt=0, description="the sweeps' check on rotation: reject the loop if "
-                                         "the sweeps turn it more than this (deg) from the maps' pose (a map bent "
-                                         "by an odometry that slips in heading through a turn). None: no check")
-    view_covariance: bool = Field(False, description="add the outer product of the sweeps' disagreement with the "
-                                  "maps' pose (their tangent, where the sweeps converge) to the loop's covariance: the "
-                                  "loop is at least that uncertain along it, in the gate, the group check and the graph")
-    view_pose_chi2: float | None = Field(None, ge=0, description="the loop takes the sweeps' pose (keeping the maps' "
-                                         "covariance) where the two poses differ beyond both registrations' "
-                                         "covariances together: chi2 (6 dof) of their tangent above this (0: always "
-                                         "where the sweeps converge). The sweeps hold no odometry, but less of the "
-                                         "place. None: the maps' pose")
 
 
 class PoseGraphConfig(Section):

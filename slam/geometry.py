@@ -121,12 +121,6 @@ def se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w, np.linalg.solve(V, T[:3, 3])
 
 
-def tangent(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """(6,) Log(inv(T_a) @ T_b), rotation first (GTSAM's Pose3 tangent order): T_b = T_a exp(xi)."""
-    omega, v = se3_log(inv(T_a) @ T_b)
-    return np.r_[omega, v]
-
-
 def exp_points(points: np.ndarray, a: np.ndarray, omega: np.ndarray, v: np.ndarray,
                then: np.ndarray | None = None) -> np.ndarray:
     """Each (N,3) point moved by its own exp(a_i [omega, v]) ((N,) scales of one twist), as

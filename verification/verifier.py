@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from loopclosure.types import LocalMap
 from slam.config import VerificationConfig
-from slam.geometry import pose_error, tangent, transform_points
+from slam.geometry import pose_error, transform_points
 from verification.acceptance import Acceptance
 from verification.initial_guess import CHAIN
 from verification.registration import (  # registration_covariance: also this module's interface
@@ -53,9 +53,6 @@ class Verifier:
         its pose is off by part of the slip; the sweeps hold no odometry. The loop keeps the
         maps' pose (the sweeps' was measured worse where the maps are sound: docs/results.md 22).
         None: no check.
-    view_check_deg: the same check on rotation: reject where the converged sweeps turn the query
-        more than this (deg) from the maps' pose (an odometry that slips in heading through a turn
-        bends the map: the loop is off in yaw by part of the bend). None: no rotation check.
 
     The covariance (`covariance`, and its inverse as the result's `information`) is the one every
     later stage uses: the consistency gate, the group check and the pose graph's loop factor.
@@ -76,9 +73,6 @@ class Verifier:
         min_information_ratio: float,
         view_check_m: float | None,
         view_min_fitness: float,
-        view_check_deg: float | None = None,
-        view_covariance: bool = False,
-        view_pose_chi2: float | None = None,
         require_converged: bool = True,
         stop_on_accept: bool = True,
         cache_size: int = 16,
@@ -94,8 +88,7 @@ class Verifier:
         self.min_information_ratio = min_information_ratio
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
-        self.view_check_m, self.view_min_fitness, self.view_check_deg = view_check_m, view_min_fitness, view_check_deg
-        self.view_covariance, self.view_pose_chi2 = view_covariance, view_pose_chi2
+        self.view_check_m, self.view_min_fitness = view_check_m, view_min_fitness
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
@@ -120,20 +113,15 @@ class Verifier:
         return inflation_factor(C, self.covariance_inflation, self.covariance_inflation_exponent,
                                 self.covariance_reference_m)
 
-    def covariance(self, out: RegistrationOutput, disagreement: np.ndarray | None = None) -> np.ndarray | None:
+    def covariance(self, out: RegistrationOutput) -> np.ndarray | None:
         """(6,6) covariance of the loop, rotation (rad) first then translation (m): the inflated
-        `registration_covariance` plus the floor, plus the outer product of `disagreement` (the
-        (6,) tangent from the maps' pose to the sweeps', `view_covariance`) where given. None
-        where the registration gives none."""
+        `registration_covariance` plus the floor. None where the registration gives none."""
         C = registration_covariance(out)
-        if C is None:
-            return None
-        C = self.inflation(C) * C + self.floor
-        return C if disagreement is None else C + np.outer(disagreement, disagreement)
+        return None if C is None else self.inflation(C) * C + self.floor
 
-    def information(self, out: RegistrationOutput, disagreement: np.ndarray | None = None) -> np.ndarray:
+    def information(self, out: RegistrationOutput) -> np.ndarray:
         """(6,6) information, rotation first: the inverse of `covariance` (zeros where there is none)."""
-        C = self.covariance(out, disagreement)
+        C = self.covariance(out)
         if C is None:
             return np.zeros((6, 6))
         info = np.linalg.inv(C)
@@ -206,36 +194,26 @@ class Verifier:
             if ok and self.stop_on_accept:
                 break
         name, out, m, ok, reason = best
-        sweeps = self._sweeps(query_map, match_map, keys, out.T) if ok else None
-        T_sweeps = None if sweeps is None else sweeps.T
-        apart = None if T_sweeps is None else pose_error(out.T, T_sweeps)
-        if apart is not None and self.view_check_m is not None and apart[0] > self.view_check_m:
-            ok, reason = False, f"the keyframes' sweeps put it {apart[0]:.2f} m from the maps' pose"
-        elif apart is not None and self.view_check_deg is not None and apart[1] > self.view_check_deg:
-            ok, reason = False, f"the keyframes' sweeps turn it {apart[1]:.2f} deg from the maps' pose"
-        disagreement = None if T_sweeps is None or not self.view_covariance else tangent(out.T, T_sweeps)
-        info = self.information(out, disagreement) if ok else np.zeros((6, 6))
-        T_loop = T_sweeps if ok and sweeps is not None and self._sweeps_win(out, sweeps, keys) else out.T
+        apart = self._sweeps_apart(query_map, match_map, keys, out.T) if ok else None
+        if apart is not None and apart > self.view_check_m:
+            ok, reason = False, f"the keyframes' sweeps put it {apart:.2f} m from the maps' pose"
+        info = self.information(out) if ok else np.zeros((6, 6))
         return VerificationResult(
-            accepted=ok, T_match_query=T_loop, information=info, fitness=m.fitness, rmse=m.rmse,
+            accepted=ok, T_match_query=out.T, information=info, fitness=m.fitness, rmse=m.rmse,
             overlap=m.overlap, reason=reason, initial_guess=name,
             extra={"structure_fitness": m.structure_fitness, "converged": out.converged,
                    "num_inliers": out.num_inliers, "error": out.error, "guesses": tried,
                    "translation_ratio": translation_conditioning(out.H),
                    "registration_covariance": registration_covariance(out),
-                   "sweeps_apart_m": None if apart is None else apart[0],
-                   "sweeps_apart_deg": None if apart is None else apart[1]},
+                   "sweeps_apart_m": apart},
         )
 
-    def _sweeps(self, query_map: LocalMap, match_map: LocalMap, keys: tuple[int, int] | None,
-                T_maps: np.ndarray) -> RegistrationOutput | None:
-        """The keyframes' sweeps' registration (T_match_query), from the maps' T_maps; None where the
-        sweeps' checks and covariance are all off, a map has no sweep, or the sweeps' registration
-        does not converge with view_min_fitness inliers (no second opinion)."""
-        if self.view_check_m is None and self.view_check_deg is None and not self.view_covariance \
-                and self.view_pose_chi2 is None:
-            return None
-        if query_map.view is None or match_map.view is None:
+    def _sweeps_apart(self, query_map: LocalMap, match_map: LocalMap, keys: tuple[int, int] | None,
+                      T_maps: np.ndarray) -> float | None:
+        """How far (m) the keyframes' sweeps, aligned from the maps' T_maps (T_match_query), put the
+        query from T_maps; None where the check is off, a map has no sweep, or the sweeps'
+        registration does not converge with view_min_fitness inliers (no second opinion)."""
+        if self.view_check_m is None or query_map.view is None or match_map.view is None:
             return None
         n_min = self.acceptance.min_points
         if len(query_map.view) < n_min or len(match_map.view) < n_min:
@@ -245,23 +223,10 @@ class Verifier:
         # until it settles: a sweep pair still sliding after the usual iterations is what the check is for
         out = self.registration.align_prepared(src, tgt, T_maps, coarse=False,
                                                max_iterations=_SWEEP_ITERATIONS * self.registration.max_iterations)
-        fitness = out.num_inliers / max(len(src), 1)
+        (apart, turn), fitness = pose_error(T_maps, out.T), out.num_inliers / max(len(src), 1)
         logger.debug("sweeps of %s: converged %s, fitness %.2f, %.2f m / %.2f deg from the maps' pose", keys,
-                     out.converged, fitness, *pose_error(T_maps, out.T))
-        return out if out.converged and fitness >= self.view_min_fitness else None
-
-    def _sweeps_win(self, maps: RegistrationOutput, sweeps: RegistrationOutput, keys) -> bool:
-        """Whether the loop takes the sweeps' pose (view_pose_chi2): their tangent from the maps'
-        pose is beyond both registrations' covariances together (chi2 above the bound; 0: always)."""
-        if self.view_pose_chi2 is None:
-            return False
-        C_maps, C_sweeps = self.covariance(maps), self.covariance(sweeps)
-        if C_maps is None or C_sweeps is None:
-            return False
-        d = tangent(maps.T, sweeps.T)
-        chi2 = float(d @ np.linalg.solve(C_maps + C_sweeps, d))
-        logger.debug("sweeps of %s: chi2 %.1f against the maps' pose", keys, chi2)
-        return chi2 > self.view_pose_chi2
+                     out.converged, fitness, apart, turn)
+        return apart if out.converged and fitness >= self.view_min_fitness else None
 
 
 def translation_sigma(C: np.ndarray) -> float:

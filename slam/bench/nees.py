@@ -83,7 +83,8 @@ class LoopError:
 
 def se3_error(T_measured: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     """(6,) Log(T_measured^-1 T_true), rotation first (GTSAM's Pose3 tangent order)."""
-    return geometry.tangent(T_measured, T_true)
+    omega, v = geometry.se3_log(geometry.inv(T_measured) @ T_true)
+    return np.r_[omega, v]
 
 
 def run_config(results: Path) -> dict:
