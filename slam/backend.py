@@ -72,7 +72,7 @@ class LoopClosureBackend:
             session = load_session(session)
         if session is not None:
             check_compatible(session, self.config.loop_closure.descriptor)
-        self.pipeline = SlamPipeline(self.config, session=session)
+        self.pipeline = SlamPipeline(self.config, session=session, external_odometry=True)
         self._stamps: list[float] = []
         self.jumps: list[int] = []  # scans whose step from the previous one exceeded the limits
 

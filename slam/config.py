@@ -304,6 +304,11 @@ class VerificationConfig(Section):
                                        "the sweeps do not; the loop keeps the maps' pose). None: no check")
     view_min_fitness: float = Field(0.5, ge=0, le=1, description="share of the query sweep's points that must be "
                                     "inliers for the sweeps' check to count")
+    external_covariance_scale: float = Field(3.0, gt=0, description="with an external odometry (--odometry, a bag's "
+                                             "odometry topic, the Python back-end), the loop covariance is this times "
+                                             "larger: its keyframe maps are merged at that odometry's poses and carry "
+                                             "its local errors, which the registration cannot see (fitted with A-LOAM: "
+                                             "docs/results.md 24); 1: as for our own odometry")
 
 
 class PoseGraphConfig(Section):

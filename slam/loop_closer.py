@@ -31,8 +31,10 @@ def descriptor_params(config: LoopClosureConfig) -> dict:
 class LoopCloser:
     """Keeps one description per keyframe; proposes and verifies loops for each new keyframe."""
 
-    def __init__(self, loop: LoopClosureConfig, verification: VerificationConfig, timer: StageTimer, verifier=None):
-        """verifier: verifies candidates (`Verifier.verify`); default the one `verification` describes."""
+    def __init__(self, loop: LoopClosureConfig, verification: VerificationConfig, timer: StageTimer, verifier=None,
+                 external: bool = False):
+        """verifier: verifies candidates (`Verifier.verify`); default the one `verification` describes
+        (external: for maps merged at an external odometry's poses, `external_covariance_scale`)."""
         self.config = loop
         self.descriptor = get_descriptor(loop.descriptor, **descriptor_params(loop))
         self.max_distance = (loop.max_descriptor_distance if loop.max_descriptor_distance is not None
@@ -40,7 +42,7 @@ class LoopCloser:
         self.index = DescriptorIndex(self.descriptor, num_candidates=loop.num_candidates,
                                      exclusion_keyframes=loop.exclusion_keyframes,
                                      exclusion_seconds=loop.exclusion_seconds)
-        self.verifier = verifier if verifier is not None else get_verifier(verification)
+        self.verifier = verifier if verifier is not None else get_verifier(verification, external=external)
         self.timer = timer
         self.keyframes: list[Keyframe] = []  # position = keyframe id (a saved map's come first)
         self.queries: list[RetrievalRecord] = []

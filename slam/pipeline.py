@@ -46,14 +46,15 @@ class SlamPipeline:
     """
 
     def __init__(self, config: SlamConfig, azimuth_times: bool = False, session: Session | None = None,
-                 background_odometry: bool = False, verifier=None):
+                 background_odometry: bool = False, verifier=None, external_odometry: bool = False):
         """azimuth_times: derive per-point times from azimuth for frames without them (see
         `odometry.azimuth_timestamps`); `resolve_azimuth_times` picks it from config and dataset.
         session: a saved map to close loops into; it stays fixed, this run is joined to it.
         background_odometry: run the odometry in a worker process (slam.odometry.worker), so that
         `submit_scan` can go ahead of `complete_scan`; call `close` at the end.
         verifier: what verifies loop candidates (`verification.verifier.Verifier.verify`); default
-        the one `config.verification` describes."""
+        the one `config.verification` describes. external_odometry: scans will come with an external
+        odometry's poses (`process_pose`): loops take `verification.external_covariance_scale`."""
         self.config = config
         self.azimuth_times = azimuth_times
         self.background_odometry = background_odometry
@@ -66,7 +67,8 @@ class SlamPipeline:
         self.aligned = session is None
         self.alignment: np.ndarray | None = None  # T_map_odometry once aligned to a session
         self.graph = self._new_graph(anchor_first=True)
-        self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer, verifier)
+        self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer, verifier,
+                                       external=external_odometry)
                             if config.loop_closure.enabled else None)
         if session is not None and self.loop_closer is not None:
             self.loop_closer.add_map(session)

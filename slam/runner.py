@@ -242,9 +242,11 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
     if resume and output is None:
         raise SlamError("--resume needs the results folder of the interrupted run (-o)")
     # the pipeline first: a bad descriptor or config fails before any results folder exists
-    replay = ReplayVerifier(get_verifier(config.verification)) if resume else None
+    external = odometry is not None
+    replay = ReplayVerifier(get_verifier(config.verification, external=external)) if resume else None
     pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session,
-                            background_odometry=config.odometry.background and odometry is None, verifier=replay)
+                            background_odometry=config.odometry.background and not external, verifier=replay,
+                            external_odometry=external)
     folder = results_dir(output, dataset.name)
     gt = dataset.gt_poses
     anchor = gt[0] if gt is not None else np.eye(4)

@@ -68,6 +68,12 @@ def test_backend_removes_external_odometry_drift(backend_run, world):
         assert metres < 1.0 and degrees < 5.0
 
 
+def test_backend_loops_take_the_external_covariance_scale():
+    """The back-end is fed an external odometry's poses: its loops' covariance is scaled for it."""
+    backend = LoopClosureBackend()
+    assert backend.pipeline.loop_closer.verifier.scale == backend.config.verification.external_covariance_scale > 1
+
+
 def test_backend_refuses_time_going_backwards_and_bad_poses():
     backend = LoopClosureBackend()
     points = np.random.default_rng(0).uniform(-20, 20, (2000, 3))

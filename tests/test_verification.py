@@ -254,3 +254,24 @@ def test_a_loop_whose_sweeps_disagree_with_its_maps_is_rejected(world):
     assert pose_error(T_true, within.T_match_query)[0] > 0.5
     no_view = verify(LocalMap(points=query.points), view_check_m=0.4)
     assert no_view.accepted and no_view.extra["sweeps_apart_m"] is None
+
+
+def test_maps_of_an_external_odometry_get_the_external_covariance_scale(world, match_map):
+    """external: the maps were merged at an external odometry's poses, so the loop's covariance
+    (the one the gate, the group check and the graph use) is external_covariance_scale times ours."""
+    from slam.config import load_config
+    from slam.loop_closer import LoopCloser
+    from slam.timing import StageTimer
+
+    T_true = make(rot_z(np.radians(5.0)), [1.0, 0.5, 0.0])
+    query, guesses = local_map(world, T_true), initial_guesses(graph_guess(T_true, np.eye(4)))
+    ours = verifier_with(get_verifier().registration).verify(query, match_map, guesses)
+    theirs = verifier_with(get_verifier().registration, external=True, external_covariance_scale=3.0).verify(
+        query, match_map, guesses)
+    assert ours.accepted and theirs.accepted
+    np.testing.assert_allclose(theirs.information * 3.0, ours.information, rtol=0.05,
+                               atol=0.01 * np.abs(ours.information).max())  # ICP reruns: threads, tiny jitter
+    config = load_config()
+    assert LoopCloser(config.loop_closure, config.verification, StageTimer(), external=True).verifier.scale == \
+        config.verification.external_covariance_scale
+    assert LoopCloser(config.loop_closure, config.verification, StageTimer()).verifier.scale == 1.0

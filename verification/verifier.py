@@ -53,6 +53,9 @@ class Verifier:
         its pose is off by part of the slip; the sweeps hold no odometry. The loop keeps the
         maps' pose (the sweeps' was measured worse where the maps are sound: docs/results.md 22).
         None: no check.
+    external_covariance_scale, external: with external (the maps were merged at an external
+        odometry's poses, not registered on these scans), the covariance is this times larger: such
+        maps carry that odometry's local errors, which the registration cannot see.
 
     The covariance (`covariance`, and its inverse as the result's `information`) is the one every
     later stage uses: the consistency gate, the group check and the pose graph's loop factor.
@@ -73,6 +76,8 @@ class Verifier:
         min_information_ratio: float,
         view_check_m: float | None,
         view_min_fitness: float,
+        external_covariance_scale: float = 1.0,
+        external: bool = False,
         require_converged: bool = True,
         stop_on_accept: bool = True,
         cache_size: int = 16,
@@ -89,6 +94,7 @@ class Verifier:
         self.require_converged = require_converged
         self.stop_on_accept = stop_on_accept
         self.view_check_m, self.view_min_fitness = view_check_m, view_min_fitness
+        self.scale = external_covariance_scale if external else 1.0
         # Prepared clouds (downsampled, covariances, KD-tree) by keyframe id: a match keyframe is
         # usually verified against several consecutive queries.
         self._cache: OrderedDict[int, PreparedCloud] = OrderedDict()
@@ -115,9 +121,10 @@ class Verifier:
 
     def covariance(self, out: RegistrationOutput) -> np.ndarray | None:
         """(6,6) covariance of the loop, rotation (rad) first then translation (m): the inflated
-        `registration_covariance` plus the floor. None where the registration gives none."""
+        `registration_covariance` plus the floor, times external_covariance_scale for maps merged at
+        an external odometry's poses. None where the registration gives none."""
         C = registration_covariance(out)
-        return None if C is None else self.inflation(C) * C + self.floor
+        return None if C is None else self.scale * (self.inflation(C) * C + self.floor)
 
     def information(self, out: RegistrationOutput) -> np.ndarray:
         """(6,6) information, rotation first: the inverse of `covariance` (zeros where there is none)."""
