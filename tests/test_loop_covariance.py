@@ -169,6 +169,29 @@ def test_nees_bench_recovers_the_registration_covariance_and_fits_the_model():
     k_flat, b_flat = fit_inflation_model(errors, [verifier.inflation(C) * C for C in unit], floor, ref)
     assert b_flat < 0.25  # the errors already match the inflated covariances: nothing left to grow
 
+
+def test_nees_bench_undoes_the_external_covariance_scale_of_a_run_on_an_external_odometry(tmp_path):
+    """A run on an external odometry (metrics.json names it) wrote external_covariance_scale times
+    the covariance; the bench recovers the same registration covariance C from either run."""
+    import json
+
+    import yaml
+    from slam.bench.nees import LoopError, registration_covariances
+    from slam.config import VerificationConfig
+
+    C = np.diag([1e-7, 2e-7, 1.5e-7, 4e-6, 3e-6, 5e-6])
+    for external in (False, True):
+        verifier = get_verifier(external=external, external_covariance_scale=3.0)
+        run = tmp_path / str(external)
+        run.mkdir()
+        ver = {**VerificationConfig().model_dump(mode="json"), "external_covariance_scale": 3.0}
+        (run / "config.yaml").write_text(yaml.safe_dump({"verification": ver}))
+        (run / "metrics.json").write_text(json.dumps({"odometry": {"source": "poses.txt"}} if external else {}))
+        sigma = verifier.scale * (verifier.inflation(C) * C + verifier.floor)
+        recovered = registration_covariances(run, [LoopError(1, 0, np.zeros(6), sigma)])[0]
+        np.testing.assert_allclose(recovered, C, rtol=1e-6)
+
+
 def _conditioning(closed: bool, scale: float, noise: float, seed: int = 1) -> float:
     rng = np.random.default_rng(seed)
     T = g.make(g.rot_z(0.02), np.array([0.5, 0.2, 0.0]) * scale)

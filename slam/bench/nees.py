@@ -142,15 +142,20 @@ def summarize(loops: list[LoopError]) -> dict:
 
 
 def registration_covariances(results: Path, loops: list[LoopError]) -> list[np.ndarray]:
-    """Each loop's registration covariance C, recovered from Sigma = inflation(C) C + floor with the
-    run's config (`verifier.inflation_factor`; a run without the exponent had one inflation)."""
+    """Each loop's registration covariance C, recovered from Sigma = scale (inflation(C) C + floor)
+    with the run's config (`verifier.inflation_factor`; a run without the exponent had one
+    inflation; scale: external_covariance_scale for a run on an external odometry, whose
+    metrics.json names it, else 1)."""
     ver = run_config(results).get("verification", {})
     if "covariance_inflation" not in ver:
         raise SystemExit(f"{results}: not a run with the metric loop covariance (no verification.covariance_inflation)")
     floor = np.diag([np.radians(ver["covariance_floor_deg"]) ** 2] * 3 + [ver["covariance_floor_m"] ** 2] * 3)
     k, b = ver["covariance_inflation"], ver.get("covariance_inflation_exponent", 0.0)
     ref = ver.get("covariance_reference_m", 1.0)
-    return [unscale(lp.covariance - floor, k, b, ref) for lp in loops]
+    metrics = results / "metrics.json"
+    external = metrics.exists() and "odometry" in json.loads(metrics.read_text())
+    scale = ver.get("external_covariance_scale", 1.0) if external else 1.0
+    return [unscale(lp.covariance / scale - floor, k, b, ref) for lp in loops]
 
 
 def unscale(D: np.ndarray, k: float, exponent: float, reference_m: float) -> np.ndarray:
