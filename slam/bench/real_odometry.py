@@ -12,7 +12,9 @@ same but with z put on the synthetic ground, since KITTI's ground truth disagree
 z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (off by more than
 slam.evaluation.loops.WRONG_LOOP_M or WRONG_LOOP_DEG) are counted against the cast poses: the
 scans' own truth. Beside each score: the oracle bound (`slam.bench.oracle_loops.pipeline_bound`: the
-same graph with a perfect loop at every revisit), as a ratio to A-LOAM's ATE over the keyframes.
+same graph with a perfect loop at every revisit), as a ratio to A-LOAM's ATE over the keyframes;
+and the accepted loops' NEES against that truth (`slam.bench.nees.loop_errors`: mean 6 when their
+covariance is honest).
 Each sequence resumes from what it wrote (the scans, then the run, then the scores).
 """
 from __future__ import annotations
@@ -56,21 +58,31 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     accepted = [(int(r["query"]), int(r["match"]), geometry.from_xyz_quat(np.array([r[k] for k in "x y z qx qy qz qw".split()])))
                 for r in loops if int(r["accepted"])]
     row = {"sequence": seq, "scans": len(dataset), "loops_verified": len(loops), "loops_accepted": len(accepted)}
+    from slam.bench.nees import loop_errors
     from slam.bench.oracle_loops import pipeline_bound
 
     for name, gt_file_cam in (("kitti_gt", gt_file), ("cast_poses", world / "poses" / "00_render.txt")):
         gt = dataset.from_gt_frame(read_kitti_poses(gt_file_cam)) if name == "cast_poses" else dataset.gt_poses
         traj = evaluate_trajectories(gt, est, odometry=odo)
         errors = accepted_loop_errors(accepted, gt)
+        nees = [lp.nees for lp in loop_errors(results, gt)]
         bound_base, bound = pipeline_bound(read_kitti_poses(gt_file_cam), read_kitti_poses(odo_file), tr, config)
         row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
                      "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
                      "bound_ratio": bound / bound_base, "bound_m": bound,
                      "wrong_loops": count_wrong_loops(errors),
                      "max_loop_error_m": max((e[0] for e in errors), default=None),
-                     "max_loop_error_deg": max((e[1] for e in errors), default=None)}
+                     "max_loop_error_deg": max((e[1] for e in errors), default=None),
+                     "loop_nees_mean": float(np.mean(nees)) if nees else None,
+                     "loop_nees_median": float(np.median(nees)) if nees else None}
     (results / "real_odometry.json").write_text(json.dumps(row, indent=2, default=float))
     return row
+
+
+def _nees(score: dict) -> str:
+    """The loop NEES cell (chi2(6): mean 6, median 5.35 for an honest covariance)."""
+    mean, median = score.get("loop_nees_mean"), score.get("loop_nees_median")
+    return "-" if mean is None else f"{mean:.1f} / {median:.1f}"
 
 
 def main() -> int:
@@ -88,14 +100,14 @@ def main() -> int:
     config = load_config(args.config)
     rows = [run_one(seq.strip(), args.output, args.real, config) for seq in args.sequences.split(",")]
     print("| seq | truth | scans | loops acc/verified | ATE A-LOAM (m) | oracle bound | ATE after (m) | after/A-LOAM | "
-          "after/bound | wrong loops |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "after/bound | wrong loops | loop NEES mean / median |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         for name in ("cast_poses", "kitti_gt"):
             k = r[name]
             print(f"| {r['sequence']} | {name} | {r['scans']} | {r['loops_accepted']}/{r['loops_verified']} | "
                   f"{k['ate_odometry_m']:.3f} | {k['bound_ratio']:.2f}x | {k['ate_after_m']:.3f} | {k['ratio']:.2f}x | "
-                  f"{k['ratio'] / k['bound_ratio']:.2f} | {k['wrong_loops']} |")
+                  f"{k['ratio'] / k['bound_ratio']:.2f} | {k['wrong_loops']} | {_nees(k)} |")
     (args.output / "summary.json").write_text(json.dumps(rows, indent=2, default=float))
     return 0
 
