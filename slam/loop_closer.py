@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+
 import numpy as np
 
 from loopclosure.descriptors.base import get_descriptor
