@@ -338,6 +338,15 @@ class PoseGraphConfig(Section):
                                       "keyframes (their update, the expensive one, then comes that rarely; the gate and "
                                       "the group check see them at once, the graph's estimate when they enter); 1: each "
                                       "loop at once")
+    fit_noise: Literal["off", "external", "all"] = Field(
+        "external", description="at the end of the run, scale the odometry edges' rotation and translation "
+        "covariances and the loops' by the maximum-likelihood fit to the accepted loops' residuals against the "
+        "odometry chain (slam.noise_fit), and solve the graph again with them (the scales go to metrics.json, "
+        "the scaled edges to odometry_edges.csv): the stated edge noise is a guess the loops measure. external: "
+        "only when the poses come from an external odometry (--odometry, a bag's odometry topic, the Python "
+        "back-end); all: our odometry's runs too; off: never")
+    fit_noise_min_loops: int = Field(10, ge=3, description="fit_noise needs at least this many accepted loops "
+                                     "along the odometry chain, else the graph keeps its stated noise")
 
 
 class ConsistencyConfig(Section):

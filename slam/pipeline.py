@@ -67,6 +67,8 @@ class SlamPipeline:
         self.aligned = session is None
         self.alignment: np.ndarray | None = None  # T_map_odometry once aligned to a session
         self.graph = self._new_graph(anchor_first=True)
+        self.external = external_odometry
+        self.noise_scales = None  # pose_graph.fit_noise's NoiseScales, once fitted (`finish`)
         self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer, verifier,
                                        external=external_odometry)
                             if config.loop_closure.enabled else None)
@@ -205,7 +207,25 @@ class SlamPipeline:
         if self.loop_closer is not None:
             with self.timer("consistency"):
                 self.consistency.finish(self.graph)
+            self._fit_noise()
         return records
+
+    def _fit_noise(self) -> None:
+        """pose_graph.fit_noise: the graph's noise scaled to its loops (`PoseGraph.calibrate`), the
+        scaled edges in `odometry_edges`, the scales in `noise_scales`."""
+        pg = self.config.pose_graph
+        if pg.fit_noise == "off" or (pg.fit_noise == "external" and not self.external):
+            return
+        with self.timer("fit_noise"):
+            scales = self.graph.calibrate(pg.fit_noise_min_loops)
+        if scales is None:
+            return
+        self.noise_scales = scales
+        D = np.diag([scales.rotation ** -0.5] * 3 + [scales.translation ** -0.5] * 3)
+        for edge in self.odometry_edges:
+            edge.information = D @ edge.information @ D
+        logger.info("noise fitted to %d loops (%d left out): odometry rotation x%.3g, translation x%.3g, loops x%.3g "
+                    "(variances)", scales.loops, scales.outliers, scales.rotation, scales.translation, scales.loop)
 
     def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:
         with self.timer("local_map"):

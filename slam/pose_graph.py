@@ -122,6 +122,8 @@ class PoseGraph:
         self._loops: dict[int, gtsam.BetweenFactorPose3] = {}  # handle -> the loop's Gaussian factor
         self._robust: dict[int, gtsam.BetweenFactorPose3] = {}  # handle -> the loop's factor in iSAM2
         self._loop_scale: dict[int, float] = {}  # handle -> information's largest eigenvalue, every loop
+        self._loop_info: dict[int, np.ndarray] = {}  # handle -> the loop's information in the graph
+        self._scales: tuple[np.ndarray, float] | None = None  # (D, loop factor) once `calibrate` fitted them
         self._loop_index: dict[int, int] = {}  # handle -> iSAM2 factor index
         self._pending_loops: list[tuple[int, int]] = []  # (handle, position in _new_factors)
         self._held: list[int] = []  # handles of loops added but not yet given to iSAM2 (loop_every)
@@ -176,6 +178,8 @@ class PoseGraph:
         name = f"odometry {i}->{j}"
         measured = self._measurement(name, i, j, T_i_j)
         information = _information(information, name)
+        if self._scales is not None:
+            information = self._scales[0] @ information @ self._scales[0]
         if self._floor is not None:
             information = _floored(information, self._floor)
         noise = gtsam.noiseModel.Gaussian.Information(information)
@@ -190,10 +194,13 @@ class PoseGraph:
         name = f"loop {query}->{match}"
         measured = self._measurement(name, match, query, T_match_query)
         information = _information(information, name)
+        if self._scales is not None:
+            information = information / self._scales[1]
         gaussian = gtsam.noiseModel.Gaussian.Information(information)
         noise = gtsam.noiseModel.Robust.Create(self._kernel, gaussian)
         handle, self._next_handle = self._next_handle, self._next_handle + 1
         self._loop_scale[handle] = np.linalg.eigvalsh(information)[-1]
+        self._loop_info[handle] = information
         self._robust[handle] = gtsam.BetweenFactorPose3(match, query, measured, noise)
         self._held.append(handle)
         # g2o cannot store robust models: export the Gaussian part.
@@ -219,7 +226,7 @@ class PoseGraph:
             raise KeyError(f"no loop with handle {handle} in the graph")
         if handle in self._held:  # never given to iSAM2
             self._held.remove(handle)
-            del self._loops[handle], self._robust[handle]
+            del self._loops[handle], self._robust[handle], self._loop_info[handle]
             self.num_loops -= 1
             return
         if handle not in self._loop_index:
@@ -227,7 +234,7 @@ class PoseGraph:
             if handle in self.dropped_loops:
                 return
         self._remove.append(self._loop_index.pop(handle))
-        del self._loops[handle], self._robust[handle]
+        del self._loops[handle], self._robust[handle], self._loop_info[handle]
         self._loops_since_update += 1
         self.num_loops -= 1
 
@@ -497,9 +504,87 @@ class PoseGraph:
         self._floor, self._all_factors = floor, odometry
         self._odometry = {p: (i, j, T, _floored(info, floor)) for p, (i, j, T, info) in self._odometry.items()}
 
+    def calibrate(self, min_loops: int):
+        """Fit the noise scales of the odometry edges (rotation and translation blocks) and of the
+        loops from the loops in the graph (`slam.noise_fit`: their residuals against the odometry
+        chain), then solve afresh with every odometry edge's and loop's covariance scaled so; edges
+        and loops added later get the same scales. Loops whose keyframes are not both on one chain
+        of odometry edges (a saved map's) do not count. Returns the NoiseScales, or None (nothing
+        changed) with fewer than min_loops such loops or where GTSAM cannot solve the scaled graph
+        (a warning)."""
+        from slam.noise_fit import chain_covariances, fit_scales
+
+        self.converge()
+        steps, covariances, node, segment = [], [], {}, {}  # node: key -> index on the chain; segment: key -> piece
+        for i, j, measured, information in self._odometry.values():
+            if not steps or i != last:  # a new piece of chain: an identity step with no noise joins it on
+                steps.append(np.eye(4))
+                covariances.append(np.zeros((6, 6)))
+                node[i], segment[i] = len(steps), len(steps)  # a piece is named by its first node
+            steps.append(measured.matrix())
+            covariances.append(np.linalg.inv(information))
+            node[j], segment[j], last = len(steps), segment[i], j
+        loops = [(h, *f.keys()) for h, f in self._loops.items()]
+        loops = [(h, m, q) for h, m, q in loops
+                 if m in node and q in node and segment[m] == segment[q] and node[m] < node[q]]
+        if len(loops) < max(min_loops, 3):
+            return None
+        pairs = np.array([(node[m], node[q]) for _, m, q in loops])
+        rotation, translation = chain_covariances(np.stack(steps), np.stack(covariances), pairs)
+        poses = [np.eye(4)]
+        for step in steps:
+            poses.append(poses[-1] @ step)
+        residuals = []
+        for (h, m, q), (a, b) in zip(loops, pairs):
+            omega, v = geometry.se3_log(geometry.inv(geometry.inv(poses[a]) @ poses[b]) @ self._loops[h].measured().matrix())
+            residuals.append(np.r_[omega, v])
+        loop_covariances = np.array([np.linalg.inv(self._loop_info[h]) for h, _, _ in loops])
+        scales = fit_scales(np.array(residuals), rotation, translation, loop_covariances)
+        if not self._rescale(scales):
+            return None
+        return scales
+
+    def _rescale(self, scales) -> bool:
+        """Solve afresh with the odometry covariances and the loops' scaled by `scales`; False (the
+        graph unchanged, a warning) where GTSAM cannot."""
+        D = np.diag([scales.rotation ** -0.5] * 3 + [scales.translation ** -0.5] * 3)
+        odometry = {p: (i, j, T, D @ info @ D) for p, (i, j, T, info) in self._odometry.items()}
+        info = {h: I / scales.loop for h, I in self._loop_info.items()}
+        factors, all_factors = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+        for position in range(self._all_factors.size()):
+            if position in odometry:
+                i, j, measured, information = odometry[position]
+                factor = gtsam.BetweenFactorPose3(i, j, measured, gtsam.noiseModel.Gaussian.Information(information))
+            else:
+                factor = self._all_factors.at(position)
+            factors.add(factor)
+            all_factors.add(factor)
+        loops, robust = {}, {}
+        for h, factor in self._loops.items():
+            m, q = factor.keys()
+            gaussian = gtsam.noiseModel.Gaussian.Information(info[h])
+            loops[h] = gtsam.BetweenFactorPose3(m, q, factor.measured(), gaussian)
+            robust[h] = gtsam.BetweenFactorPose3(m, q, factor.measured(), gtsam.noiseModel.Robust.Create(self._kernel, gaussian))
+            factors.add(robust[h])
+        try:
+            isam, indices = self._solve(factors, self._last_estimate())
+        except _GTSAM_ERRORS as error:
+            logger.warning("the pose graph could not be solved with its noise scaled by the loops' fit (%s): "
+                           "kept as it was", _message(error))
+            return False
+        self._isam, self._all_factors, self._odometry = isam, all_factors, odometry
+        self._loops, self._robust, self._loop_info = loops, robust, info
+        self._loop_index = {h: indices[all_factors.size() + n] for n, h in enumerate(loops)}
+        if self._scales is not None:  # fitted before: the new scales are on top of the old
+            D, scales_loop = self._scales[0] @ D, self._scales[1] * scales.loop
+        else:
+            scales_loop = scales.loop
+        self._scales = (D, scales_loop)
+        return True
+
     def _drop(self, handle: int, why: str) -> None:
         factor = self._loops.pop(handle)
-        del self._robust[handle]
+        del self._robust[handle], self._loop_info[handle]
         self.num_loops -= 1
         match, query = factor.keys()
         self.dropped_loops[handle] = f"the pose graph could not be solved with it ({why})"

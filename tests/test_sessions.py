@@ -62,6 +62,9 @@ def test_backend_removes_external_odometry_drift(backend_run, world):
     assert accepted and not any(loop.in_map for loop in accepted)
     before, after = ate(world.gt_poses, odometry).trans.rmse, ate(world.gt_poses, poses).trans.rmse
     assert after < 0.5 * before, (before, after)
+    # the edge noise was fitted to the loops at the end (pose_graph.fit_noise, external by default)
+    fitted = backend.pipeline.noise_scales
+    assert (fitted is not None and fitted.loops >= 10) == (len(accepted) >= backend.config.pose_graph.fit_noise_min_loops)
     for loop in accepted:  # every accepted loop measures the true relative pose
         truth = geometry.inv(world.gt_poses[loop.match_scan]) @ world.gt_poses[loop.query_scan]
         metres, degrees = geometry.pose_error(truth, loop.T_match_query)

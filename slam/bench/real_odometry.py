@@ -12,7 +12,8 @@ same but with z put on the synthetic ground, since KITTI's ground truth disagree
 z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (off by more than
 slam.evaluation.loops.WRONG_LOOP_M or WRONG_LOOP_DEG) are counted against the cast poses: the
 scans' own truth. Beside each score: the oracle bound (`slam.bench.oracle_loops.pipeline_bound`: the
-same graph with a perfect loop at every revisit), as a ratio to A-LOAM's ATE over the keyframes;
+same graph, its edges scaled as the run's pose_graph.fit_noise scaled them, with a perfect loop at every
+revisit), as a ratio to A-LOAM's ATE over the keyframes;
 and the accepted loops' NEES against that truth (`slam.bench.nees.loop_errors`: mean 6 when their
 covariance is honest).
 Each sequence resumes from what it wrote (the scans, then the run, then the scores).
@@ -61,12 +62,15 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     from slam.bench.nees import loop_errors
     from slam.bench.oracle_loops import pipeline_bound
 
+    scales = json.loads((results / "metrics.json").read_text()).get("noise_fit")  # pose_graph.fit_noise's, if it ran
+    row["noise_fit"] = scales
     for name, gt_file_cam in (("kitti_gt", gt_file), ("cast_poses", world / "poses" / "00_render.txt")):
         gt = dataset.from_gt_frame(read_kitti_poses(gt_file_cam)) if name == "cast_poses" else dataset.gt_poses
         traj = evaluate_trajectories(gt, est, odometry=odo)
         errors = accepted_loop_errors(accepted, gt)
         nees = [lp.nees for lp in loop_errors(results, gt)]
-        bound_base, bound = pipeline_bound(read_kitti_poses(gt_file_cam), read_kitti_poses(odo_file), tr, config)
+        bound_base, bound = pipeline_bound(read_kitti_poses(gt_file_cam), read_kitti_poses(odo_file), tr, config,
+                                           scales=scales)
         row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
                      "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
                      "bound_ratio": bound / bound_base, "bound_m": bound,
@@ -108,6 +112,11 @@ def main() -> int:
             print(f"| {r['sequence']} | {name} | {r['scans']} | {r['loops_accepted']}/{r['loops_verified']} | "
                   f"{k['ate_odometry_m']:.3f} | {k['bound_ratio']:.2f}x | {k['ate_after_m']:.3f} | {k['ratio']:.2f}x | "
                   f"{k['ratio'] / k['bound_ratio']:.2f} | {k['wrong_loops']} | {_nees(k)} |")
+    for r in rows:
+        fit = r.get("noise_fit")
+        print(f"{r['sequence']}: " + ("edge noise as configured (no fit)" if not fit else
+              f"edge noise fitted to {fit['loops']} loops: rotation x{fit['rotation']:.3g}, translation "
+              f"x{fit['translation']:.3g}, loops x{fit['loop']:.3g} (variances; the bound uses them)"))
     (args.output / "summary.json").write_text(json.dumps(rows, indent=2, default=float))
     return 0
 

@@ -41,6 +41,8 @@ def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarra
     }
     if pipeline.loop_closer is not None:
         metrics["loops"]["consistency"] = pipeline.consistency.summary()
+    if pipeline.noise_scales is not None:
+        metrics["noise_fit"] = pipeline.noise_scales.as_dict()
     gt = dataset.gt_poses
     if gt is None or len(gt) < n:
         return metrics

@@ -1,0 +1,109 @@
+"""The pose graph's noise scales, fitted from the run's own loops.
+
+The odometry edges' stated noise (the fixed model, the drift model, a registration's Hessian) is a
+guess made before the run; the accepted loops measure it. A loop from keyframe m to q measures
+T_m_q, which the odometry chain predicts: under the stated noise the residual
+e = Log(T_odo_m_q^-1 T_loop) (GTSAM's tangent, rotation first, in q's frame) has covariance
+
+    S = s_rot A + s_trans B + s_loop L
+
+where A and B are the chain's compounded rotation and translation covariances (each edge's blocks
+carried to q with the adjoint, so heading noise grows into position with the lever arm) and L is the
+loop's own covariance. The three scales are the maximum of the residuals' likelihood, each loop
+taken on its own (a composite likelihood: loops that share a stretch of odometry are not
+independent, which leaves the estimate consistent but counts such stretches more than once). Loops
+whose chi2 under the fit is above OUTLIER_CHI2 are left out of it and the fit is redone, so a few
+wrong loops do not set the scales. Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
+takes the chain and the loops from the graph.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from slam import geometry
+from slam.odometry.covariance import adjoint
+
+OUTLIER_CHI2 = 22.46  # chi2(6) at 0.999
+LOG_SCALE_BOUND = np.log(1e3)  # scales are fitted within 1e-3 .. 1e3
+_ROUNDS = 3
+
+
+@dataclass
+class NoiseScales:
+    """Factors on the stated covariances (variances): odometry edges' rotation block, their
+    translation block, and the loops'; `loops` fitted, `outliers` left out of the fit, `chi2_median`
+    of the fitted loops under the fitted scales (about 5.3 when the model fits)."""
+
+    rotation: float
+    translation: float
+    loop: float
+    loops: int
+    outliers: int
+    chi2_median: float
+
+    def as_dict(self) -> dict:
+        return {"rotation": round(self.rotation, 5), "translation": round(self.translation, 5),
+                "loop": round(self.loop, 5), "loops": self.loops, "outliers": self.outliers,
+                "chi2_median": round(self.chi2_median, 3)}
+
+
+def chain_covariances(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation part, translation part), each (L,6,6): the covariance of T_a_b along a chain of
+    steps (K,4,4) (step k from node k to k+1) with body-frame covariances (K,6,6), for each pair
+    (a, b) of node indices, a < b (L,2), from the steps' rotation blocks alone and their translation
+    blocks alone (their sum is the chain's covariance; cross blocks are dropped). Prefix sums in the
+    chain's first frame: cov(T_a_b) = Ad(T_b^-1) (P_b - P_a) Ad(T_b^-1)^T, P_n = sum over k < n of
+    Ad(T_k+1) C_k Ad(T_k+1)^T."""
+    steps, covariances = np.asarray(steps, float), np.asarray(covariances, float)
+    poses = np.empty((len(steps) + 1, 4, 4))
+    poses[0] = np.eye(4)
+    for k, step in enumerate(steps):
+        poses[k + 1] = poses[k] @ step
+    A = adjoint(poses[1:])
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    back = adjoint(geometry.inv(poses[pairs[:, 1]]))
+    parts = []
+    for block in (slice(0, 3), slice(3, 6)):
+        C = np.zeros_like(covariances)
+        C[:, block, block] = covariances[:, block, block]
+        prefix = np.concatenate([np.zeros((1, 6, 6)), np.cumsum(A @ C @ np.swapaxes(A, 1, 2), axis=0)])
+        D = prefix[pairs[:, 1]] - prefix[pairs[:, 0]]
+        parts.append(back @ D @ np.swapaxes(back, 1, 2))
+    return parts[0], parts[1]
+
+
+def _nll(log_scales: np.ndarray, e: np.ndarray, A: np.ndarray, B: np.ndarray, L: np.ndarray) -> float:
+    sr, st, sl = np.exp(np.clip(log_scales, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
+    S = sr * A + st * B + sl * L
+    sign, logdet = np.linalg.slogdet(S)
+    if np.any(sign <= 0):
+        return np.inf
+    return float(0.5 * (logdet.sum() + np.einsum("li,li->", e, np.linalg.solve(S, e[..., None])[..., 0])))
+
+
+def _chi2(scales, e, A, B, L) -> np.ndarray:
+    S = scales[0] * A + scales[1] * B + scales[2] * L
+    return np.einsum("li,li->l", e, np.linalg.solve(S, e[..., None])[..., 0])
+
+
+def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_part: np.ndarray,
+               loop_covariances: np.ndarray) -> NoiseScales:
+    """The scales (see the module) from loop residuals (L,6) and their covariance parts (L,6,6)
+    each: maximum likelihood over the log scales (Nelder-Mead), outliers out, redone."""
+    e, A, B, L = (np.asarray(x, float) for x in (residuals, rotation_part, translation_part, loop_covariances))
+    use = np.ones(len(e), bool)
+    x = np.zeros(3)
+    for _ in range(_ROUNDS):
+        x = minimize(_nll, x, args=(e[use], A[use], B[use], L[use]), method="Nelder-Mead",
+                     options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 2000}).x
+        scales = np.exp(np.clip(x, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
+        chi2 = _chi2(scales, e, A, B, L)
+        keep = chi2 < OUTLIER_CHI2
+        if keep.sum() < 3 or np.array_equal(keep, use):
+            break
+        use = keep
+    return NoiseScales(float(scales[0]), float(scales[1]), float(scales[2]), int(use.sum()),
+                       int((~use).sum()), float(np.median(chi2[use])))
