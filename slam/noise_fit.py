@@ -14,7 +14,7 @@ taken on its own (a composite likelihood: loops that share a stretch of odometry
 independent, which leaves the estimate consistent but counts such stretches more than once). Loops
 whose chi2 under the fit is above OUTLIER_CHI2 are left out of it and the fit is redone, so a few
 wrong loops do not set the scales. Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
-takes the chain and the loops from the graph.
+takes the chain and the loops from the graph and calls `fit_chain_loops`.
 """
 from __future__ import annotations
 
@@ -107,3 +107,20 @@ def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_par
         use = keep
     return NoiseScales(float(scales[0]), float(scales[1]), float(scales[2]), int(use.sum()),
                        int((~use).sum()), float(np.median(chi2[use])))
+
+
+def fit_chain_loops(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarray, loops: np.ndarray,
+                    loop_covariances: np.ndarray) -> NoiseScales:
+    """The scales from a chain of steps (K,4,4) with body-frame covariances (K,6,6) and loops
+    (L,4,4) measuring T_a_b for the node pairs (L,2) (a < b), with covariances (L,6,6)."""
+    poses = np.empty((len(steps) + 1, 4, 4))
+    poses[0] = np.eye(4)
+    for k, step in enumerate(steps):
+        poses[k + 1] = poses[k] @ step
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    residuals = []
+    for (a, b), T_loop in zip(pairs, loops):
+        omega, v = geometry.se3_log(geometry.inv(geometry.inv(poses[a]) @ poses[b]) @ T_loop)
+        residuals.append(np.r_[omega, v])
+    rotation, translation = chain_covariances(steps, covariances, pairs)
+    return fit_scales(np.array(residuals), rotation, translation, loop_covariances)

@@ -14,6 +14,7 @@ from slam.keyframes import Keyframe, KeyframeSelector
 from slam.local_maps.builders import get_local_map
 from slam.loop_closer import LoopCloser
 from slam.loops import LoopRecord
+from slam.noise_fit import fit_chain_loops
 from slam.odometry.deskew import sweep_times, to_mid_sweep, wants_deskew
 from slam.odometry.edges import EdgeCovariance, OdometryEdge
 from slam.odometry.worker import get_odometry_worker
@@ -217,7 +218,7 @@ class SlamPipeline:
         if pg.fit_noise == "off" or (pg.fit_noise == "external" and not self.external):
             return
         with self.timer("fit_noise"):
-            scales = self.graph.calibrate(pg.fit_noise_min_loops)
+            scales = self.graph.calibrate(pg.fit_noise_min_loops, fit_chain_loops)
         if scales is None:
             return
         self.noise_scales = scales

@@ -504,16 +504,14 @@ class PoseGraph:
         self._floor, self._all_factors = floor, odometry
         self._odometry = {p: (i, j, T, _floored(info, floor)) for p, (i, j, T, info) in self._odometry.items()}
 
-    def calibrate(self, min_loops: int):
+    def calibrate(self, min_loops: int, fit):
         """Fit the noise scales of the odometry edges (rotation and translation blocks) and of the
         loops from the loops in the graph (`slam.noise_fit`: their residuals against the odometry
         chain), then solve afresh with every odometry edge's and loop's covariance scaled so; edges
         and loops added later get the same scales. Loops whose keyframes are not both on one chain
         of odometry edges (a saved map's) do not count. Returns the NoiseScales, or None (nothing
         changed) with fewer than min_loops such loops or where GTSAM cannot solve the scaled graph
-        (a warning)."""
-        from slam.noise_fit import chain_covariances, fit_scales
-
+        (a warning). fit: `slam.noise_fit.fit_chain_loops` (passed in: the graph holds no statistics)."""
         self.converge()
         steps, covariances, node, segment = [], [], {}, {}  # node: key -> index on the chain; segment: key -> piece
         for i, j, measured, information in self._odometry.values():
@@ -530,16 +528,9 @@ class PoseGraph:
         if len(loops) < max(min_loops, 3):
             return None
         pairs = np.array([(node[m], node[q]) for _, m, q in loops])
-        rotation, translation = chain_covariances(np.stack(steps), np.stack(covariances), pairs)
-        poses = [np.eye(4)]
-        for step in steps:
-            poses.append(poses[-1] @ step)
-        residuals = []
-        for (h, m, q), (a, b) in zip(loops, pairs):
-            omega, v = geometry.se3_log(geometry.inv(geometry.inv(poses[a]) @ poses[b]) @ self._loops[h].measured().matrix())
-            residuals.append(np.r_[omega, v])
+        measured = np.stack([self._loops[h].measured().matrix() for h, _, _ in loops])
         loop_covariances = np.array([np.linalg.inv(self._loop_info[h]) for h, _, _ in loops])
-        scales = fit_scales(np.array(residuals), rotation, translation, loop_covariances)
+        scales = fit(np.stack(steps), np.stack(covariances), pairs, measured, loop_covariances)
         if not self._rescale(scales):
             return None
         return scales

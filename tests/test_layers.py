@@ -25,7 +25,7 @@ LAYERS = [
                 "loopclosure.types", "verification.types"]),
     ("libraries and readers", ["loopclosure/", "verification/", "slam.datasets/"]),
     ("odometry, local maps, evaluation, simulation", ["slam.odometry/", "slam.local_maps/", "slam.evaluation/",
-                                                       "slam.simulation/"]),
+                                                       "slam.simulation/", "slam.noise_fit"]),
     ("the algorithm", ["slam.keyframes", "slam.loops", "slam.pose_graph", "slam.loop_closer", "slam.consistency",
                        "slam.session", "slam.pipeline", "slam.backend", "slam.relocalize", "slam.describe"]),
     ("results, report, viewer", ["slam.results/", "slam.report/", "slam.viewer/"]),

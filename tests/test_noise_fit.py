@@ -6,7 +6,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slam import geometry as g
-from slam.noise_fit import chain_covariances, fit_scales
+from slam.noise_fit import chain_covariances, fit_chain_loops, fit_scales
 from slam.odometry.covariance import compound_covariance
 from slam.pose_graph import PoseGraph, sigmas_to_information
 
@@ -120,7 +120,7 @@ def test_calibrate_finds_a_too_loose_rotation_and_solves_with_it():
     rng = np.random.default_rng(3)
     graph, truth = _graph_with_loops(rng, stated_rot=5 * ROT)
     before = _error(graph, truth)
-    scales = graph.calibrate(min_loops=10)
+    scales = graph.calibrate(10, fit_chain_loops)
     assert scales is not None and scales.loops >= 100
     assert scales.rotation < 0.2  # the true variance is 1/25 of the stated
     assert 0.3 < scales.translation < 3.0
@@ -134,4 +134,4 @@ def test_calibrate_finds_a_too_loose_rotation_and_solves_with_it():
 def test_calibrate_needs_enough_loops():
     rng = np.random.default_rng(4)
     graph, truth = _graph_with_loops(rng, stated_rot=ROT)
-    assert graph.calibrate(min_loops=10_000) is None
+    assert graph.calibrate(10_000, fit_chain_loops) is None
