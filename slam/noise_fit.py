@@ -44,10 +44,23 @@ class NoiseScales:
     outliers: int
     chi2_median: float
 
+    def edge_weights(self) -> np.ndarray:
+        """(6,6) D with D I D the scaled information of an edge whose information was I."""
+        return np.diag([self.rotation ** -0.5] * 3 + [self.translation ** -0.5] * 3)
+
     def as_dict(self) -> dict:
         return {"rotation": round(self.rotation, 5), "translation": round(self.translation, 5),
                 "loop": round(self.loop, 5), "loops": self.loops, "outliers": self.outliers,
                 "chi2_median": round(self.chi2_median, 3)}
+
+
+def _chain_poses(steps: np.ndarray) -> np.ndarray:
+    """(K+1,4,4) the chain's nodes in its first frame: node n after steps 0 .. n-1."""
+    poses = np.empty((len(steps) + 1, 4, 4))
+    poses[0] = np.eye(4)
+    for k, step in enumerate(steps):
+        poses[k + 1] = poses[k] @ step
+    return poses
 
 
 def chain_covariances(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,10 +71,7 @@ def chain_covariances(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndar
     chain's first frame: cov(T_a_b) = Ad(T_b^-1) (P_b - P_a) Ad(T_b^-1)^T, P_n = sum over k < n of
     Ad(T_k+1) C_k Ad(T_k+1)^T."""
     steps, covariances = np.asarray(steps, float), np.asarray(covariances, float)
-    poses = np.empty((len(steps) + 1, 4, 4))
-    poses[0] = np.eye(4)
-    for k, step in enumerate(steps):
-        poses[k + 1] = poses[k] @ step
+    poses = _chain_poses(steps)
     A = adjoint(poses[1:])
     pairs = np.asarray(pairs, int).reshape(-1, 2)
     back = adjoint(geometry.inv(poses[pairs[:, 1]]))
@@ -113,10 +123,7 @@ def fit_chain_loops(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarra
                     loop_covariances: np.ndarray) -> NoiseScales:
     """The scales from a chain of steps (K,4,4) with body-frame covariances (K,6,6) and loops
     (L,4,4) measuring T_a_b for the node pairs (L,2) (a < b), with covariances (L,6,6)."""
-    poses = np.empty((len(steps) + 1, 4, 4))
-    poses[0] = np.eye(4)
-    for k, step in enumerate(steps):
-        poses[k + 1] = poses[k] @ step
+    poses = _chain_poses(steps)
     pairs = np.asarray(pairs, int).reshape(-1, 2)
     residuals = []
     for (a, b), T_loop in zip(pairs, loops):

@@ -222,7 +222,7 @@ class SlamPipeline:
         if scales is None:
             return
         self.noise_scales = scales
-        D = np.diag([scales.rotation ** -0.5] * 3 + [scales.translation ** -0.5] * 3)
+        D = scales.edge_weights()
         for edge in self.odometry_edges:
             edge.information = D @ edge.information @ D
         logger.info("noise fitted to %d loops (%d left out): odometry rotation x%.3g, translation x%.3g, loops x%.3g "

@@ -196,17 +196,20 @@ class PoseGraph:
         information = _information(information, name)
         if self._scales is not None:
             information = information / self._scales[1]
-        gaussian = gtsam.noiseModel.Gaussian.Information(information)
-        noise = gtsam.noiseModel.Robust.Create(self._kernel, gaussian)
         handle, self._next_handle = self._next_handle, self._next_handle + 1
         self._loop_scale[handle] = np.linalg.eigvalsh(information)[-1]
         self._loop_info[handle] = information
-        self._robust[handle] = gtsam.BetweenFactorPose3(match, query, measured, noise)
+        self._loops[handle], self._robust[handle] = self._loop_factors(match, query, measured, information)
         self._held.append(handle)
-        # g2o cannot store robust models: export the Gaussian part.
-        self._loops[handle] = gtsam.BetweenFactorPose3(match, query, measured, gaussian)
         self.num_loops += 1
         return handle
+
+    def _loop_factors(self, match: int, query: int, measured: gtsam.Pose3, information: np.ndarray):
+        """(Gaussian, robust) between-factors of a loop: iSAM2 takes the robust one; g2o cannot
+        store robust models, so the Gaussian one is exported (and GNC's input)."""
+        gaussian = gtsam.noiseModel.Gaussian.Information(information)
+        return (gtsam.BetweenFactorPose3(match, query, measured, gaussian),
+                gtsam.BetweenFactorPose3(match, query, measured, gtsam.noiseModel.Robust.Create(self._kernel, gaussian)))
 
     def _measurement(self, name: str, a: int, b: int, T_a_b: np.ndarray) -> gtsam.Pose3:
         """The checked relative pose of a between-factor from keyframe a to b."""
@@ -482,12 +485,16 @@ class PoseGraph:
 
     def _floored_factors(self, floor: float) -> gtsam.NonlinearFactorGraph:
         """_all_factors with each odometry edge's information strengthened to `floor` (`_floored`)."""
+        return self._with_odometry({p: (i, j, T, _floored(info, floor)) for p, (i, j, T, info) in self._odometry.items()})
+
+    def _with_odometry(self, odometry: dict) -> gtsam.NonlinearFactorGraph:
+        """_all_factors with the odometry edges made afresh from `odometry` (as `_odometry`: position
+        -> (i, j, measured, information)); the priors as they are."""
         graph = gtsam.NonlinearFactorGraph()
         for position in range(self._all_factors.size()):
-            if position in self._odometry:
-                i, j, measured, information = self._odometry[position]
-                noise = gtsam.noiseModel.Gaussian.Information(_floored(information, floor))
-                graph.add(gtsam.BetweenFactorPose3(i, j, measured, noise))
+            if position in odometry:
+                i, j, measured, information = odometry[position]
+                graph.add(gtsam.BetweenFactorPose3(i, j, measured, gtsam.noiseModel.Gaussian.Information(information)))
             else:
                 graph.add(self._all_factors.at(position))
         return graph
@@ -538,24 +545,15 @@ class PoseGraph:
     def _rescale(self, scales) -> bool:
         """Solve afresh with the odometry covariances and the loops' scaled by `scales`; False (the
         graph unchanged, a warning) where GTSAM cannot."""
-        D = np.diag([scales.rotation ** -0.5] * 3 + [scales.translation ** -0.5] * 3)
+        D = scales.edge_weights()
         odometry = {p: (i, j, T, D @ info @ D) for p, (i, j, T, info) in self._odometry.items()}
         info = {h: I / scales.loop for h, I in self._loop_info.items()}
-        factors, all_factors = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
-        for position in range(self._all_factors.size()):
-            if position in odometry:
-                i, j, measured, information = odometry[position]
-                factor = gtsam.BetweenFactorPose3(i, j, measured, gtsam.noiseModel.Gaussian.Information(information))
-            else:
-                factor = self._all_factors.at(position)
-            factors.add(factor)
-            all_factors.add(factor)
+        all_factors = self._with_odometry(odometry)
+        factors = gtsam.NonlinearFactorGraph()
+        factors.push_back(all_factors)
         loops, robust = {}, {}
         for h, factor in self._loops.items():
-            m, q = factor.keys()
-            gaussian = gtsam.noiseModel.Gaussian.Information(info[h])
-            loops[h] = gtsam.BetweenFactorPose3(m, q, factor.measured(), gaussian)
-            robust[h] = gtsam.BetweenFactorPose3(m, q, factor.measured(), gtsam.noiseModel.Robust.Create(self._kernel, gaussian))
+            loops[h], robust[h] = self._loop_factors(*factor.keys(), factor.measured(), info[h])
             factors.add(robust[h])
         try:
             isam, indices = self._solve(factors, self._last_estimate())
@@ -567,10 +565,10 @@ class PoseGraph:
         self._loops, self._robust, self._loop_info = loops, robust, info
         self._loop_index = {h: indices[all_factors.size() + n] for n, h in enumerate(loops)}
         if self._scales is not None:  # fitted before: the new scales are on top of the old
-            D, scales_loop = self._scales[0] @ D, self._scales[1] * scales.loop
+            D, loop = self._scales[0] @ D, self._scales[1] * scales.loop
         else:
-            scales_loop = scales.loop
-        self._scales = (D, scales_loop)
+            loop = scales.loop
+        self._scales = (D, loop)
         return True
 
     def _drop(self, handle: int, why: str) -> None:

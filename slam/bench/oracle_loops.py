@@ -108,12 +108,13 @@ def pipeline_bound(gt_cam, odo_cam, tr, config, radius: float = 4.0, scales: dic
     `--pipeline` builds (`pipeline_graph`) with a perfect loop at every revisit, solved with each
     of LOOP_SIGMAS; the least. scales: a run's metrics.json "noise_fit" (pose_graph.fit_noise): the
     edges' rotation and translation covariances scaled by it, as that run's graph had them at the end."""
+    from slam.noise_fit import NoiseScales
     from slam.pose_graph import external_edge_information
 
     gt, odo, nodes = pipeline_graph(gt_cam, odo_cam, tr, config)
     loops = revisit_loops(gt, nodes, radius)
     base = ate(gt[nodes], odo[nodes]).trans.rmse
-    D = np.eye(6) if scales is None else np.diag([scales["rotation"] ** -0.5] * 3 + [scales["translation"] ** -0.5] * 3)
+    D = np.eye(6) if scales is None else NoiseScales(**scales).edge_weights()
     return base, min(solve(gt, odo, nodes, loops, lambda T: D @ external_edge_information(config, T)[0] @ D, lm, ld)
                      for lm, ld in LOOP_SIGMAS)
 
