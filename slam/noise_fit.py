@@ -85,18 +85,18 @@ def chain_covariances(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndar
     return parts[0], parts[1]
 
 
+def _chi2(S: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """(L,) e_l^T S_l^-1 e_l."""
+    return np.einsum("li,li->l", e, np.linalg.solve(S, e[..., None])[..., 0])
+
+
 def _nll(log_scales: np.ndarray, e: np.ndarray, A: np.ndarray, B: np.ndarray, L: np.ndarray) -> float:
     sr, st, sl = np.exp(np.clip(log_scales, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
     S = sr * A + st * B + sl * L
     sign, logdet = np.linalg.slogdet(S)
     if np.any(sign <= 0):
         return np.inf
-    return float(0.5 * (logdet.sum() + np.einsum("li,li->", e, np.linalg.solve(S, e[..., None])[..., 0])))
-
-
-def _chi2(scales, e, A, B, L) -> np.ndarray:
-    S = scales[0] * A + scales[1] * B + scales[2] * L
-    return np.einsum("li,li->l", e, np.linalg.solve(S, e[..., None])[..., 0])
+    return float(0.5 * (logdet.sum() + _chi2(S, e).sum()))
 
 
 def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_part: np.ndarray,
@@ -110,7 +110,7 @@ def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_par
         x = minimize(_nll, x, args=(e[use], A[use], B[use], L[use]), method="Nelder-Mead",
                      options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 2000}).x
         scales = np.exp(np.clip(x, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
-        chi2 = _chi2(scales, e, A, B, L)
+        chi2 = _chi2(scales[0] * A + scales[1] * B + scales[2] * L, e)
         keep = chi2 < OUTLIER_CHI2
         if keep.sum() < 3 or np.array_equal(keep, use):
             break
