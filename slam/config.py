@@ -339,8 +339,8 @@ class PoseGraphConfig(Section):
                                       "the group check see them at once, the graph's estimate when they enter); 1: each "
                                       "loop at once")
     fit_noise: Literal["off", "external", "all"] = Field(
-        "external", description="at the end of the run, scale the odometry edges' rotation and translation "
-        "covariances and the loops' by the maximum-likelihood fit to the accepted loops' residuals against the "
+        "external", description="at the end of the run, scale the odometry edges' rotation covariances and "
+        "the loops' by the maximum-likelihood fit to the accepted loops' residuals against the "
         "odometry chain (slam.noise_fit), and solve the graph again with them (the scales go to metrics.json, "
         "the scaled edges to odometry_edges.csv): the stated edge noise is a guess the loops measure. external: "
         "only when the poses come from an external odometry (--odometry, a bag's odometry topic, the Python "

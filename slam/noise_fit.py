@@ -9,11 +9,14 @@ e = Log(T_odo_m_q^-1 T_loop) (GTSAM's tangent, rotation first, in q's frame) has
 
 where A and B are the chain's compounded rotation and translation covariances (each edge's blocks
 carried to q with the adjoint, so heading noise grows into position with the lever arm) and L is the
-loop's own covariance. The three scales are the maximum of the residuals' likelihood, each loop
+loop's own covariance. The scales are the maximum of the residuals' likelihood, each loop
 taken on its own (a composite likelihood: loops that share a stretch of odometry are not
 independent, which leaves the estimate consistent but counts such stretches more than once). Loops
 whose chi2 under the fit is above OUTLIER_CHI2 are left out of it and the fit is redone, so a few
-wrong loops do not set the scales. Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
+wrong loops do not set the scales. By default s_trans stays 1 (the stated translation noise) and
+only s_rot and s_loop are fitted: over a long chain heading noise, carried through the lever arm,
+dwarfs the steps' own translation noise, so the loops hardly constrain s_trans (KITTI 05's fit drove
+it to its bound, docs/results.md section 26). Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
 takes the chain and the loops from the graph and calls `fit_chain_loops`.
 """
 from __future__ import annotations
@@ -28,7 +31,8 @@ from slam.odometry.covariance import adjoint
 
 OUTLIER_CHI2 = 22.46  # chi2(6) at 0.999
 LOG_SCALE_BOUND = np.log(1e3)  # scales are fitted within 1e-3 .. 1e3
-_ROUNDS = 3
+_ROUNDS = 3  # Gaussian refits after the robust first fit
+_T_DOF = 4.0  # the robust first fit's Student t
 
 
 @dataclass
@@ -90,29 +94,45 @@ def _chi2(S: np.ndarray, e: np.ndarray) -> np.ndarray:
     return np.einsum("li,li->l", e, np.linalg.solve(S, e[..., None])[..., 0])
 
 
-def _nll(log_scales: np.ndarray, e: np.ndarray, A: np.ndarray, B: np.ndarray, L: np.ndarray) -> float:
-    sr, st, sl = np.exp(np.clip(log_scales, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
+def _scales(free_log_scales: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(3,) the scales: the fitted ones (log, clamped) where free, 1 elsewhere."""
+    log_scales = np.zeros(3)
+    log_scales[free] = np.clip(free_log_scales, -LOG_SCALE_BOUND, LOG_SCALE_BOUND)
+    return np.exp(log_scales)
+
+
+def _nll(free_log_scales: np.ndarray, free: np.ndarray, e: np.ndarray, A: np.ndarray, B: np.ndarray,
+         L: np.ndarray, dof: float | None = None) -> float:
+    """The loops' negative log likelihood: Gaussian, or with dof a multivariate Student t of that
+    many degrees of freedom (heavy tailed, so wrong loops cannot inflate the scales)."""
+    sr, st, sl = _scales(free_log_scales, free)
     S = sr * A + st * B + sl * L
     sign, logdet = np.linalg.slogdet(S)
     if np.any(sign <= 0):
         return np.inf
-    return float(0.5 * (logdet.sum() + _chi2(S, e).sum()))
+    chi2 = _chi2(S, e)
+    if dof is None:
+        return float(0.5 * (logdet.sum() + chi2.sum()))
+    return float(0.5 * (logdet.sum() + (dof + e.shape[1]) * np.log1p(chi2 / dof).sum()))
 
 
 def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_part: np.ndarray,
-               loop_covariances: np.ndarray) -> NoiseScales:
+               loop_covariances: np.ndarray, fit_translation: bool = False) -> NoiseScales:
     """The scales (see the module) from loop residuals (L,6) and their covariance parts (L,6,6)
-    each: maximum likelihood over the log scales (Nelder-Mead), outliers out, redone."""
+    each: maximum likelihood over the log scales (Nelder-Mead), first under a Student t (robust to
+    wrong loops), then Gaussian on the loops that pass the outlier test, redone until those stay.
+    The translation scale stays 1 unless fit_translation."""
     e, A, B, L = (np.asarray(x, float) for x in (residuals, rotation_part, translation_part, loop_covariances))
+    free = np.array([True, fit_translation, True])
     use = np.ones(len(e), bool)
-    x = np.zeros(3)
-    for _ in range(_ROUNDS):
-        x = minimize(_nll, x, args=(e[use], A[use], B[use], L[use]), method="Nelder-Mead",
-                     options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 2000}).x
-        scales = np.exp(np.clip(x, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
+    x = np.zeros(int(free.sum()))
+    for n in range(_ROUNDS + 1):
+        x = minimize(_nll, x, args=(free, e[use], A[use], B[use], L[use], _T_DOF if n == 0 else None),
+                     method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 2000}).x
+        scales = _scales(x, free)
         chi2 = _chi2(scales[0] * A + scales[1] * B + scales[2] * L, e)
         keep = chi2 < OUTLIER_CHI2
-        if keep.sum() < 3 or np.array_equal(keep, use):
+        if keep.sum() < 3 or (n > 0 and np.array_equal(keep, use)):
             break
         use = keep
     return NoiseScales(float(scales[0]), float(scales[1]), float(scales[2]), int(use.sum()),
@@ -120,7 +140,7 @@ def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_par
 
 
 def fit_chain_loops(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarray, loops: np.ndarray,
-                    loop_covariances: np.ndarray) -> NoiseScales:
+                    loop_covariances: np.ndarray, fit_translation: bool = False) -> NoiseScales:
     """The scales from a chain of steps (K,4,4) with body-frame covariances (K,6,6) and loops
     (L,4,4) measuring T_a_b for the node pairs (L,2) (a < b), with covariances (L,6,6)."""
     poses = _chain_poses(steps)
@@ -130,4 +150,4 @@ def fit_chain_loops(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarra
         omega, v = geometry.se3_log(geometry.inv(geometry.inv(poses[a]) @ poses[b]) @ T_loop)
         residuals.append(np.r_[omega, v])
     rotation, translation = chain_covariances(steps, covariances, pairs)
-    return fit_scales(np.array(residuals), rotation, translation, loop_covariances)
+    return fit_scales(np.array(residuals), rotation, translation, loop_covariances, fit_translation)

@@ -512,7 +512,7 @@ class PoseGraph:
         self._odometry = {p: (i, j, T, _floored(info, floor)) for p, (i, j, T, info) in self._odometry.items()}
 
     def calibrate(self, min_loops: int, fit):
-        """Fit the noise scales of the odometry edges (rotation and translation blocks) and of the
+        """Fit the noise scales of the odometry edges (their rotation blocks) and of the
         loops from the loops in the graph (`slam.noise_fit`: their residuals against the odometry
         chain), then solve afresh with every odometry edge's and loop's covariance scaled so; edges
         and loops added later get the same scales. Loops whose keyframes are not both on one chain

@@ -76,10 +76,19 @@ def test_fit_finds_planted_stated_noise_errors():
     """Stated rotation noise 3x the true sigma (9x the variance), translation 0.5x (0.25x): the fit
     gives 1/9 and 4 back."""
     rng = np.random.default_rng(1)
-    scales = fit_scales(*_independent_loops(rng, 300, 3 * ROT, 0.5 * TRANS))
+    scales = fit_scales(*_independent_loops(rng, 300, 3 * ROT, 0.5 * TRANS), fit_translation=True)
     assert 1 / 9 / 1.4 < scales.rotation < 1 / 9 * 1.4
     assert 4 / 1.6 < scales.translation < 4 * 1.6
     assert scales.outliers == 0 and 4.0 < scales.chi2_median < 7.0
+
+
+def test_by_default_the_translation_noise_stays_as_stated():
+    rng = np.random.default_rng(5)
+    loops = _independent_loops(rng, 300, 3 * ROT, TRANS)
+    scales = fit_scales(*loops)
+    assert scales.translation == 1.0
+    assert 1 / 9 / 1.4 < scales.rotation < 1 / 9 * 1.4
+    assert 4.0 < scales.chi2_median < 7.0
 
 
 def test_wrong_loops_are_left_out_of_the_fit():
