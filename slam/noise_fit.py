@@ -13,7 +13,9 @@ loop's own covariance. The scales are the maximum of the residuals' likelihood, 
 taken on its own (a composite likelihood: loops that share a stretch of odometry are not
 independent, which leaves the estimate consistent but counts such stretches more than once). Loops
 whose chi2 under the fit is above OUTLIER_CHI2 are left out of it and the fit is redone, so a few
-wrong loops do not set the scales. By default s_trans stays 1 (the stated translation noise) and
+wrong loops do not set the scales. The fit is used only where its model describes the loops
+(`NoiseScales.misfit`): the fitted loops' median chi2 within [0.5, 2] x chi2(6)'s median and no
+scale at its bound; else the graph keeps its stated noise. By default s_trans stays 1 (the stated translation noise) and
 only s_rot and s_loop are fitted: over a long chain heading noise, carried through the lever arm,
 dwarfs the steps' own translation noise, so the loops hardly constrain s_trans (KITTI 05's fit drove
 it to its bound, docs/results.md section 26). Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
@@ -31,6 +33,7 @@ from slam.odometry.covariance import adjoint
 
 OUTLIER_CHI2 = 22.46  # chi2(6) at 0.999
 LOG_SCALE_BOUND = np.log(1e3)  # scales are fitted within 1e-3 .. 1e3
+CHI2_MEDIAN_BAND = (0.5 * 5.348, 2.0 * 5.348)  # chi2(6)'s median 5.348: the fit's model must give about that
 _ROUNDS = 3  # Gaussian refits after the robust first fit
 _T_DOF = 4.0  # the robust first fit's Student t
 
@@ -39,7 +42,8 @@ _T_DOF = 4.0  # the robust first fit's Student t
 class NoiseScales:
     """Factors on the stated covariances (variances): odometry edges' rotation block, their
     translation block, and the loops'; `loops` fitted, `outliers` left out of the fit, `chi2_median`
-    of the fitted loops under the fitted scales (about 5.3 when the model fits)."""
+    of the fitted loops under the fitted scales (about 5.3 when the model fits); `applied`: the graph
+    was solved with them (`PoseGraph.calibrate`)."""
 
     rotation: float
     translation: float
@@ -47,15 +51,36 @@ class NoiseScales:
     loops: int
     outliers: int
     chi2_median: float
+    applied: bool = False
+
+    def misfit(self) -> str | None:
+        """Why the fitted model does not describe the loops' residuals, so its scales must not be
+        used, or None. A median chi2 far from chi2(6)'s means the residuals are not the model's
+        Gaussian (a heavy tail sets the scales, the bulk lies far inside them: KITTI 00 and 05 with
+        A-LOAM, docs/results.md section 26); a scale at its bound, that the model cannot explain them."""
+        at_bound = [name for name, v in (("rotation", self.rotation), ("translation", self.translation),
+                                         ("loop", self.loop)) if abs(np.log(v)) >= LOG_SCALE_BOUND * (1 - 1e-6)]
+        if at_bound:
+            return f"the {', '.join(at_bound)} scale ran to its bound"
+        lo, hi = CHI2_MEDIAN_BAND
+        if not lo <= self.chi2_median <= hi:
+            return (f"the fitted loops' median chi2 is {self.chi2_median:.2f}, outside [{lo:.2f}, {hi:.2f}]: "
+                    "their residuals are not the model's Gaussian")
+        return None
 
     def edge_weights(self) -> np.ndarray:
         """(6,6) D with D I D the scaled information of an edge whose information was I."""
         return np.diag([self.rotation ** -0.5] * 3 + [self.translation ** -0.5] * 3)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "NoiseScales":
+        """From `as_dict`'s (a metrics.json "noise_fit")."""
+        return cls(**{k: v for k, v in d.items() if k != "misfit"})
+
     def as_dict(self) -> dict:
         return {"rotation": round(self.rotation, 5), "translation": round(self.translation, 5),
                 "loop": round(self.loop, 5), "loops": self.loops, "outliers": self.outliers,
-                "chi2_median": round(self.chi2_median, 3)}
+                "chi2_median": round(self.chi2_median, 3), "applied": self.applied, "misfit": self.misfit()}
 
 
 def _chain_poses(steps: np.ndarray) -> np.ndarray:

@@ -213,15 +213,15 @@ class SlamPipeline:
 
     def _fit_noise(self) -> None:
         """pose_graph.fit_noise: the graph's noise scaled to its loops (`PoseGraph.calibrate`), the
-        scaled edges in `odometry_edges`, the scales in `noise_scales`."""
+        scaled edges in `odometry_edges`, the scales in `noise_scales` (also when not applied)."""
         pg = self.config.pose_graph
         if pg.fit_noise == "off" or (pg.fit_noise == "external" and not self.external):
             return
         with self.timer("fit_noise"):
             scales = self.graph.calibrate(pg.fit_noise_min_loops, fit_chain_loops)
-        if scales is None:
-            return
         self.noise_scales = scales
+        if scales is None or not scales.applied:
+            return
         D = scales.edge_weights()
         for edge in self.odometry_edges:
             edge.information = D @ edge.information @ D

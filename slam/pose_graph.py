@@ -516,9 +516,10 @@ class PoseGraph:
         loops from the loops in the graph (`slam.noise_fit`: their residuals against the odometry
         chain), then solve afresh with every odometry edge's and loop's covariance scaled so; edges
         and loops added later get the same scales. Loops whose keyframes are not both on one chain
-        of odometry edges (a saved map's) do not count. Returns the NoiseScales, or None (nothing
-        changed) with fewer than min_loops such loops or where GTSAM cannot solve the scaled graph
-        (a warning). fit: `slam.noise_fit.fit_chain_loops` (passed in: the graph holds no statistics)."""
+        of odometry edges (a saved map's) do not count. Returns the NoiseScales (`applied` False,
+        nothing changed, where the fitted model does not describe the loops, `NoiseScales.misfit`,
+        or GTSAM cannot solve the scaled graph, a warning), or None with fewer than min_loops such
+        loops. fit: `slam.noise_fit.fit_chain_loops` (passed in: the graph holds no statistics)."""
         self.converge()
         steps, covariances, node, segment = [], [], {}, {}  # node: key -> index on the chain; segment: key -> piece
         for i, j, measured, information in self._odometry.values():
@@ -538,8 +539,11 @@ class PoseGraph:
         measured = np.stack([self._loops[h].measured().matrix() for h, _, _ in loops])
         loop_covariances = np.array([np.linalg.inv(self._loop_info[h]) for h, _, _ in loops])
         scales = fit(np.stack(steps), np.stack(covariances), pairs, measured, loop_covariances)
-        if not self._rescale(scales):
-            return None
+        why = scales.misfit()
+        if why is not None:
+            logger.info("the edge noise fitted to %d loops is not used (%s): the graph keeps its stated noise",
+                        scales.loops, why)
+        scales.applied = why is None and self._rescale(scales)
         return scales
 
     def _rescale(self, scales) -> bool:

@@ -6,7 +6,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slam import geometry as g
-from slam.noise_fit import chain_covariances, fit_chain_loops, fit_scales
+from slam.noise_fit import NoiseScales, chain_covariances, fit_chain_loops, fit_scales
 from slam.odometry.covariance import compound_covariance
 from slam.pose_graph import PoseGraph, sigmas_to_information
 
@@ -112,10 +112,11 @@ def _graph_with_loops(rng, stated_rot):
         odo.append(odo[-1] @ step)
         graph.add_keyframe(k, odo[-1])
         graph.add_odometry(k - 1, k, step, sigmas_to_information(stated_rot, TRANS))
-    loop_info = sigmas_to_information(LOOP_ROT, LOOP_TRANS)
+    loop_rot, loop_trans = 5 * ROT, 5 * TRANS  # loops about as uncertain as the chains between them (identifiable)
+    loop_info = sigmas_to_information(loop_rot, loop_trans)
     for q in range(60, len(truth), 3):
         for m in range(q % 60, q - 59, 60):
-            graph.add_loop(m, q, g.inv(truth[m]) @ truth[q] @ _noise(rng, LOOP_ROT, LOOP_TRANS), loop_info)
+            graph.add_loop(m, q, g.inv(truth[m]) @ truth[q] @ _noise(rng, loop_rot, loop_trans), loop_info)
     graph.optimize()
     return graph, truth
 
@@ -130,7 +131,7 @@ def test_calibrate_finds_a_too_loose_rotation_and_solves_with_it():
     graph, truth = _graph_with_loops(rng, stated_rot=5 * ROT)
     before = _error(graph, truth)
     scales = graph.calibrate(10, fit_chain_loops)
-    assert scales is not None and scales.loops >= 100
+    assert scales is not None and scales.applied and scales.loops >= 100
     assert scales.rotation < 0.2  # the true variance is 1/25 of the stated
     assert 0.3 < scales.translation < 3.0
     assert _error(graph, truth) < before
@@ -138,6 +139,22 @@ def test_calibrate_finds_a_too_loose_rotation_and_solves_with_it():
     graph.add_odometry(len(truth) - 1, len(truth), np.eye(4), sigmas_to_information(5 * ROT, TRANS))
     info = graph._odometry[max(graph._odometry)][3]
     np.testing.assert_allclose(info[0, 0], (5 * ROT) ** -2 / scales.rotation, rtol=1e-9)
+
+
+def test_a_fit_whose_model_does_not_describe_the_loops_is_not_used():
+    fitted = dict(rotation=0.2, translation=1.0, loop=2.0, loops=50, outliers=0)
+    assert NoiseScales(**fitted, chi2_median=5.5).misfit() is None
+    assert "median chi2" in NoiseScales(**fitted, chi2_median=1.1).misfit()  # a heavy tail set the scales
+    assert "median chi2" in NoiseScales(**fitted, chi2_median=14.0).misfit()
+    assert "rotation" in NoiseScales(**{**fitted, "rotation": 1e-3}, chi2_median=5.5).misfit()
+    rng = np.random.default_rng(6)
+    graph, truth = _graph_with_loops(rng, stated_rot=5 * ROT)
+    before = graph.poses()
+    scales = graph.calibrate(10, lambda *chain: NoiseScales(**fitted, chi2_median=1.1))
+    assert scales is not None and not scales.applied
+    after = graph.poses()
+    assert all(np.allclose(after[k], before[k]) for k in before)  # the graph kept its stated noise
+    assert NoiseScales.from_dict(scales.as_dict()) == scales
 
 
 def test_calibrate_needs_enough_loops():

@@ -114,7 +114,7 @@ def pipeline_bound(gt_cam, odo_cam, tr, config, radius: float = 4.0, scales: dic
     gt, odo, nodes = pipeline_graph(gt_cam, odo_cam, tr, config)
     loops = revisit_loops(gt, nodes, radius)
     base = ate(gt[nodes], odo[nodes]).trans.rmse
-    D = np.eye(6) if scales is None else NoiseScales(**scales).edge_weights()
+    D = np.eye(6) if scales is None else NoiseScales.from_dict(scales).edge_weights()
     return base, min(solve(gt, odo, nodes, loops, lambda T: D @ external_edge_information(config, T)[0] @ D, lm, ld)
                      for lm, ld in LOOP_SIGMAS)
 

@@ -70,7 +70,7 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
         errors = accepted_loop_errors(accepted, gt)
         nees = [lp.nees for lp in loop_errors(results, gt)]
         bound_base, bound = pipeline_bound(read_kitti_poses(gt_file_cam), read_kitti_poses(odo_file), tr, config,
-                                           scales=scales)
+                                           scales=scales if scales and scales.get("applied", True) else None)
         row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
                      "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
                      "bound_ratio": bound / bound_base, "bound_m": bound,
@@ -116,7 +116,8 @@ def main() -> int:
         fit = r.get("noise_fit")
         print(f"{r['sequence']}: " + ("edge noise as configured (no fit)" if not fit else
               f"edge noise fitted to {fit['loops']} loops: rotation x{fit['rotation']:.3g}, translation "
-              f"x{fit['translation']:.3g}, loops x{fit['loop']:.3g} (variances; the bound uses them)"))
+              f"x{fit['translation']:.3g}, loops x{fit['loop']:.3g} (variances), median chi2 {fit['chi2_median']:.2f}: "
+              + ("applied (the bound uses them)" if fit.get("applied", True) else f"not applied, {fit.get('misfit')}")))
     (args.output / "summary.json").write_text(json.dumps(rows, indent=2, default=float))
     return 0
 
