@@ -13,7 +13,8 @@ z at revisits, by metres on 08; see slam/simulation/along.py). Wrong loops (off 
 slam.evaluation.loops.WRONG_LOOP_M or WRONG_LOOP_DEG) are counted against the cast poses: the
 scans' own truth. Beside each score: the oracle bound (`slam.bench.oracle_loops.pipeline_bound`: the
 same graph, its edges scaled as the run's pose_graph.fit_noise scaled them, with a perfect loop at every
-revisit), as a ratio to A-LOAM's ATE over the keyframes;
+revisit), as a ratio to A-LOAM's ATE over the keyframes, beside the run's ratio over every scan and
+over its keyframes (the like-for-like one);
 and the accepted loops' NEES against that truth (`slam.bench.nees.loop_errors`: mean 6 when their
 covariance is honest).
 Each sequence resumes from what it wrote (the scans, then the run, then the scores).
@@ -36,7 +37,8 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     from slam.datasets import get_dataset
     from slam.odometry.external import load_odometry
     from slam.datasets.poses_io import read_kitti_poses
-    from slam.evaluation.trajectory import evaluate_trajectories
+    from slam.evaluation.trajectory import ate, evaluate_trajectories
+    from slam.odometry.edges import read_edges
     from slam.evaluation.loops import accepted_loop_errors, count_wrong_loops
     from slam.runner import run_sequence
     from slam.simulation.along import read_tr, simulate_along
@@ -62,6 +64,8 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     from slam.bench.nees import loop_errors
     from slam.bench.oracle_loops import pipeline_bound
 
+    edges = read_edges(results / "odometry_edges.csv")
+    keyframes = [edges[0].from_scan] + [e.to_scan for e in edges] if edges else []
     scales = json.loads((results / "metrics.json").read_text()).get("noise_fit")  # pose_graph.fit_noise's, if it ran
     row["noise_fit"] = scales
     for name, gt_file_cam in (("kitti_gt", gt_file), ("cast_poses", world / "poses" / "00_render.txt")):
@@ -73,6 +77,9 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
                                            scales=scales if scales and scales.get("applied", True) else None)
         row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
                      "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
+                     # over the run's keyframes, as the bound is: no odometry between keyframes in it
+                     "keyframe_ratio": (ate(gt[keyframes], est[keyframes]).trans.rmse
+                                        / ate(gt[keyframes], odo[keyframes]).trans.rmse) if keyframes else None,
                      "bound_ratio": bound / bound_base, "bound_m": bound,
                      "wrong_loops": count_wrong_loops(errors),
                      "max_loop_error_m": max((e[0] for e in errors), default=None),
@@ -81,6 +88,10 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
                      "loop_nees_median": float(np.median(nees)) if nees else None}
     (results / "real_odometry.json").write_text(json.dumps(row, indent=2, default=float))
     return row
+
+
+def _per_bound(ratio: float | None, score: dict) -> str:
+    return "-" if ratio is None else f"{ratio / score['bound_ratio']:.2f}"
 
 
 def _nees(score: dict) -> str:
@@ -104,14 +115,15 @@ def main() -> int:
     config = load_config(args.config)
     rows = [run_one(seq.strip(), args.output, args.real, config) for seq in args.sequences.split(",")]
     print("| seq | truth | scans | loops acc/verified | ATE A-LOAM (m) | oracle bound | ATE after (m) | after/A-LOAM | "
-          "after/bound | wrong loops | loop NEES mean / median |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "after/bound | after/bound, keyframes | wrong loops | loop NEES mean / median |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         for name in ("cast_poses", "kitti_gt"):
             k = r[name]
             print(f"| {r['sequence']} | {name} | {r['scans']} | {r['loops_accepted']}/{r['loops_verified']} | "
                   f"{k['ate_odometry_m']:.3f} | {k['bound_ratio']:.2f}x | {k['ate_after_m']:.3f} | {k['ratio']:.2f}x | "
-                  f"{k['ratio'] / k['bound_ratio']:.2f} | {k['wrong_loops']} | {_nees(k)} |")
+                  f"{k['ratio'] / k['bound_ratio']:.2f} | {_per_bound(k.get('keyframe_ratio'), k)} | "
+                  f"{k['wrong_loops']} | {_nees(k)} |")
     for r in rows:
         fit = r.get("noise_fit")
         print(f"{r['sequence']}: " + ("edge noise as configured (no fit)" if not fit else
