@@ -11,14 +11,15 @@ where A and B are the chain's compounded rotation and translation covariances (e
 carried to q with the adjoint, so heading noise grows into position with the lever arm) and L is the
 loop's own covariance. The scales are the maximum of the residuals' likelihood, each loop
 taken on its own (a composite likelihood: loops that share a stretch of odometry are not
-independent, which leaves the estimate consistent but counts such stretches more than once). Loops
-whose chi2 under the fit is above OUTLIER_CHI2 are left out of it and the fit is redone, so a few
-wrong loops do not set the scales. The fit is used only where its model describes the loops
-(`NoiseScales.misfit`): the fitted loops' median chi2 within [0.5, 2] x chi2(6)'s median and no
-scale at its bound; else the graph keeps its stated noise. By default s_trans stays 1 (the stated translation noise) and
-only s_rot and s_loop are fitted: over a long chain heading noise, carried through the lever arm,
-dwarfs the steps' own translation noise, so the loops hardly constrain s_trans (KITTI 05's fit drove
-it to its bound, docs/results.md section 26). Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
+independent, which leaves the estimate consistent but counts such stretches more than once). The
+first fit is a Student t, so a few wrong loops cannot inflate the scales; then loops whose chi2 under
+the fit is above OUTLIER_CHI2 are left out and the fit is redone as a Gaussian until that set stays.
+By default s_trans stays 1 (the stated translation noise) and only s_rot and s_loop are fitted: over
+a long chain heading noise, carried through the lever arm, dwarfs the steps' own translation noise,
+so the loops hardly constrain s_trans (on KITTI 05 a free s_trans ran to its bound, docs/results.md
+section 26). The fit is used only where its model describes the loops (`NoiseScales.misfit`): the
+fitted loops' median chi2 within [0.5, 2] x chi2(6)'s median and no scale at its bound; else the
+graph keeps its stated noise. Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
 takes the chain and the loops from the graph and calls `fit_chain_loops`.
 """
 from __future__ import annotations
