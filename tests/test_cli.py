@@ -94,3 +94,23 @@ def test_describe_one_row_per_scan(tiny_world, tmp_path):
     assert rows.shape[0] == TINY.num_scans and np.isfinite(rows).all()
     # Consecutive scans are nearer to each other than to a scan far along the route.
     assert np.linalg.norm(rows[1] - rows[0]) < np.linalg.norm(rows[29] - rows[0])
+
+
+def test_the_run_summary_says_whether_the_edge_noise_fit_was_applied(capsys):
+    from types import SimpleNamespace
+
+    from slam.cli.run import _print_summary
+    from slam.noise_fit import NoiseScales
+
+    def summary(scales):
+        metrics = {"fps": 10.0, "peak_memory_mb": 100.0, "noise_fit": scales.as_dict()}
+        return SimpleNamespace(folder="R", num_scans=10, skipped=0, num_keyframes=4, loops_accepted=12,
+                               loops_rejected=0, metrics=metrics)
+
+    fitted = dict(rotation=0.04, translation=1.0, loop=3.6, loops=12, outliers=1)
+    _print_summary(summary(NoiseScales(**fitted, chi2_median=5.7, applied=True)))
+    out = capsys.readouterr().out
+    assert "edge noise fitted to 12 loops (1 left out): applied: odometry rotation x0.04" in out
+    _print_summary(summary(NoiseScales(**fitted, chi2_median=1.1)))
+    out = capsys.readouterr().out
+    assert "not applied, the graph keeps its stated noise (the fitted loops' median chi2 is 1.10" in out
