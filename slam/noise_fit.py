@@ -166,7 +166,7 @@ def fit_scales(residuals: np.ndarray, rotation_part: np.ndarray, translation_par
 
 
 def fit_chain_loops(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarray, loops: np.ndarray,
-                    loop_covariances: np.ndarray, fit_translation: bool = False) -> NoiseScales:
+                    loop_covariances: np.ndarray) -> NoiseScales:
     """The scales from a chain of steps (K,4,4) with body-frame covariances (K,6,6) and loops
     (L,4,4) measuring T_a_b for the node pairs (L,2) (a < b), with covariances (L,6,6)."""
     poses = _chain_poses(steps)
@@ -176,4 +176,4 @@ def fit_chain_loops(steps: np.ndarray, covariances: np.ndarray, pairs: np.ndarra
         omega, v = geometry.se3_log(geometry.inv(geometry.inv(poses[a]) @ poses[b]) @ T_loop)
         residuals.append(np.r_[omega, v])
     rotation, translation = chain_covariances(steps, covariances, pairs)
-    return fit_scales(np.array(residuals), rotation, translation, loop_covariances, fit_translation)
+    return fit_scales(np.array(residuals), rotation, translation, loop_covariances)
