@@ -73,6 +73,13 @@ class NoiseScales:
         """(6,6) D with D I D the scaled information of an edge whose information was I."""
         return np.diag([self.rotation ** -0.5] * 3 + [self.translation ** -0.5] * 3)
 
+    def describe(self) -> str:
+        """One line for the run's summary and logs: what was fitted, and whether it was used."""
+        how = (f"applied: odometry rotation x{self.rotation:.3g}, translation x{self.translation:.3g}, "
+               f"loops x{self.loop:.3g} (variances)" if self.applied
+               else f"not applied, the graph keeps its stated noise ({self.misfit() or 'GTSAM could not solve it'})")
+        return f"edge noise fitted to {self.loops} loops ({self.outliers} left out): {how}"
+
     @classmethod
     def from_dict(cls, d: dict) -> "NoiseScales":
         """From `as_dict`'s (a metrics.json "noise_fit")."""

@@ -225,8 +225,7 @@ class SlamPipeline:
         D = scales.edge_weights()
         for edge in self.odometry_edges:
             edge.information = D @ edge.information @ D
-        logger.info("noise fitted to %d loops (%d left out): odometry rotation x%.3g, translation x%.3g, loops x%.3g "
-                    "(variances)", scales.loops, scales.outliers, scales.rotation, scales.translation, scales.loop)
+        logger.info("%s", scales.describe())
 
     def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:
         with self.timer("local_map"):

@@ -67,6 +67,8 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
     edges = read_edges(results / "odometry_edges.csv")
     keyframes = [edges[0].from_scan] + [e.to_scan for e in edges] if edges else []
     scales = json.loads((results / "metrics.json").read_text()).get("noise_fit")  # pose_graph.fit_noise's, if it ran
+    if scales is not None:
+        scales.setdefault("applied", True)  # runs from before the misfit rule applied every fit
     row["noise_fit"] = scales
     for name, gt_file_cam in (("kitti_gt", gt_file), ("cast_poses", world / "poses" / "00_render.txt")):
         gt = dataset.from_gt_frame(read_kitti_poses(gt_file_cam)) if name == "cast_poses" else dataset.gt_poses
@@ -74,7 +76,7 @@ def run_one(seq: str, out: Path, real: Path, config) -> dict:
         errors = accepted_loop_errors(accepted, gt)
         nees = [lp.nees for lp in loop_errors(results, gt)]
         bound_base, bound = pipeline_bound(read_kitti_poses(gt_file_cam), read_kitti_poses(odo_file), tr, config,
-                                           scales=scales if scales and scales.get("applied", True) else None)
+                                           scales=scales if scales and scales["applied"] else None)
         row[name] = {"ate_odometry_m": traj["before"]["ate_rmse_m"], "ate_after_m": traj["after"]["ate_rmse_m"],
                      "ratio": traj["after"]["ate_rmse_m"] / traj["before"]["ate_rmse_m"],
                      # over the run's keyframes, as the bound is: no odometry between keyframes in it
@@ -124,12 +126,13 @@ def main() -> int:
                   f"{k['ate_odometry_m']:.3f} | {k['bound_ratio']:.2f}x | {k['ate_after_m']:.3f} | {k['ratio']:.2f}x | "
                   f"{k['ratio'] / k['bound_ratio']:.2f} | {_per_bound(k.get('keyframe_ratio'), k)} | "
                   f"{k['wrong_loops']} | {_nees(k)} |")
+    from slam.noise_fit import NoiseScales
+
     for r in rows:
         fit = r.get("noise_fit")
         print(f"{r['sequence']}: " + ("edge noise as configured (no fit)" if not fit else
-              f"edge noise fitted to {fit['loops']} loops: rotation x{fit['rotation']:.3g}, translation "
-              f"x{fit['translation']:.3g}, loops x{fit['loop']:.3g} (variances), median chi2 {fit['chi2_median']:.2f}: "
-              + ("applied (the bound uses them)" if fit.get("applied", True) else f"not applied, {fit.get('misfit')}")))
+              NoiseScales.from_dict(fit).describe()
+              + (f", median chi2 {fit['chi2_median']:.2f}; the bound uses them" if fit["applied"] else "")))
     (args.output / "summary.json").write_text(json.dumps(rows, indent=2, default=float))
     return 0
 

@@ -26,12 +26,10 @@ def _print_summary(summary) -> None:
 
         typer.echo(f"wrong loops (> {WRONG_LOOP_M:g} m or > {WRONG_LOOP_DEG:g} deg off ground truth): "
                    f"{m['loops'].get('wrong', 0)}")
-    fit = m.get("noise_fit")  # pose_graph.fit_noise
-    if fit:
-        how = (f"applied: odometry rotation x{fit['rotation']:.3g}, translation x{fit['translation']:.3g}, "
-               f"loops x{fit['loop']:.3g} (variances)" if fit.get("applied")
-               else f"not applied, the graph keeps its stated noise ({fit.get('misfit') or 'GTSAM could not solve it'})")
-        typer.echo(f"edge noise fitted to {fit['loops']} loops ({fit['outliers']} left out): {how}")
+    if m.get("noise_fit"):  # pose_graph.fit_noise
+        from slam.noise_fit import NoiseScales
+
+        typer.echo(NoiseScales.from_dict(m["noise_fit"]).describe())
     typer.echo(f"{m['fps']:.1f} scans/s, peak memory {m['peak_memory_mb']:.0f} MB")
 
 
