@@ -59,6 +59,14 @@ class ExternalOdometryConfig(Section):
         "(A-LOAM: 0.1)")
     drift_min_distance_m: float = Field(0.5, gt=0, description="drift model: an edge shorter than this (a turn on "
                                         "the spot, a stop) is given the sigmas of this distance")
+    refine_maps: bool = Field(True, description="merge the local maps at poses registered on the scans "
+                              "(VGICP frame-to-map, as odometry.kind vgicp, from the external odometry's step), not at "
+                              "the external poses: an odometry's local errors (a heading slip) bend maps merged at its "
+                              "poses, and so the loops measured on them; the graph's edges keep the external "
+                              "odometry. One VGICP registration per scan (docs/results.md section 27)")
+    refine_max_correction_m: float = Field(1.0, gt=0, description="refine_maps: a scan the registration moves "
+                                           "farther than this from the external step stays at the external step")
+    refine_max_correction_deg: float = Field(2.0, gt=0, description="... or turns more than this (deg)")
     extrinsic: list[float] | None = Field(
         None, description="bag odometry: T_base_lidar, the LiDAR's pose in the frame the odometry poses "
         "(its child frame, e.g. base_link), as x y z roll pitch yaw (m, rad; R = Rz(yaw) Ry(pitch) Rx(roll), "

@@ -15,6 +15,8 @@ class Keyframe:
 
     local_map: dense map in this keyframe's sensor frame (None until built); stamp: seconds.
     travelled: odometry path length (m) from the start of the run to this keyframe.
+    T_map: (4,4) the pose the local map builder was given for this scan, where it is not T_odom
+        (an external odometry's scans re-registered, `odometry.external.refine_maps`).
     """
 
     id: int
@@ -23,6 +25,7 @@ class Keyframe:
     T_odom: np.ndarray
     local_map: LocalMap | None = field(default=None, repr=False)
     travelled: float = 0.0
+    T_map: np.ndarray | None = field(default=None, repr=False)
 
 
 class KeyframeSelector:

@@ -17,6 +17,7 @@ from slam.loops import LoopRecord
 from slam.noise_fit import fit_chain_loops
 from slam.odometry.deskew import sweep_times, to_mid_sweep, wants_deskew
 from slam.odometry.edges import EdgeCovariance, OdometryEdge
+from slam.odometry.refine import MapPoseRefiner
 from slam.odometry.worker import get_odometry_worker
 from slam.pose_graph import PoseGraph, external_edge_information, odometry_information
 from slam.session import Session
@@ -90,6 +91,7 @@ class SlamPipeline:
         self._step_source = "model"  # where this edge's step covariances come from
         self._said_fallback = False
         self._jumped = False
+        self.map_poses = None  # odometry.external.refine_maps: MapPoseRefiner, made on the first external pose
 
     @property
     def odometry(self):
@@ -163,7 +165,13 @@ class SlamPipeline:
             motion = geometry.inv(self.odom_poses[-1]) @ T_odom
         if motion is not None:
             points = self._deskew(points, times, motion)
-        return self._add(index, stamp, T_odom, points, frame.labels, sigma)
+        T_map = None
+        if self.external and ext.refine_maps:
+            if self.map_poses is None:
+                self.map_poses = MapPoseRefiner(self.config.data, self.config.odometry, ext)
+            with self.timer("refine_maps"):
+                T_map = self.map_poses.pose(T_odom, points)
+        return self._add(index, stamp, T_odom, points, frame.labels, sigma, T_map=T_map)
 
     def _add_step(self, T_odom: np.ndarray, covariance: np.ndarray | None, source: str) -> None:
         """Compound the step from the previous scan to T_odom, with its (6,6) covariance or None (unknown)."""
@@ -185,14 +193,17 @@ class SlamPipeline:
         self.odometry.prime(scans)
 
     def _add(self, index: int, stamp: float, T_odom: np.ndarray, points: np.ndarray,
-             labels: np.ndarray | None, sigma: float, reduced: bool = False) -> ScanResult:
-        """reduced: `points` already are the local map's subset of the scan (the odometry made it)."""
+             labels: np.ndarray | None, sigma: float, reduced: bool = False,
+             T_map: np.ndarray | None = None) -> ScanResult:
+        """reduced: `points` already are the local map's subset of the scan (the odometry made it).
+        T_map: the pose the local map merges the scan at, where it is not T_odom (`MapPoseRefiner`)."""
         with self.timer("local_map"):
-            self.local_map.add_scan(T_odom, points, labels, sigma, reduced=reduced)
+            self.local_map.add_scan(T_odom if T_map is None else T_map, points, labels, sigma, reduced=reduced)
         result = ScanResult(index, T_odom, points, sigma)
         if self.selector.is_keyframe(T_odom):
             self.selector.accept(T_odom)
             result.keyframe = self._new_keyframe(index, stamp, T_odom)
+            result.keyframe.T_map = T_map
         for _ in range(1 + (self._leading_skips if not self.odom_poses else 0)):
             self.odom_poses.append(T_odom)
             self.scan_keyframe.append(len(self.keyframes) - 1)
@@ -209,6 +220,10 @@ class SlamPipeline:
             with self.timer("consistency"):
                 self.consistency.finish(self.graph)
             self._fit_noise()
+        if self.map_poses is not None and self.map_poses.rejected:
+            logger.info("local maps: %d of %d scans left at the external odometry's step (the registration "
+                        "moved them farther than odometry.external.refine_max_correction_*)",
+                        self.map_poses.rejected, self.map_poses.scans)
         return records
 
     def _fit_noise(self) -> None:
@@ -229,7 +244,7 @@ class SlamPipeline:
 
     def _finish_keyframe(self, kf: Keyframe, centre: float) -> list[LoopRecord]:
         with self.timer("local_map"):
-            kf.local_map = self.local_map.build(kf.T_odom, centre)
+            kf.local_map = self.local_map.build(kf.T_odom if kf.T_map is None else kf.T_map, centre)
         return self._close_loops(kf)
 
     def skip_scan(self, index: int) -> bool:

@@ -123,6 +123,7 @@ class VgicpOdometry:
         self._deskew = data.deskew
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
+        self.rejected = 0  # registrations not taken (`register`'s max_correction)
 
     def _source(self, points: np.ndarray):
         import small_gicp
@@ -134,10 +135,15 @@ class VgicpOdometry:
             num_neighbors=self._num_neighbors, num_threads=self._threads)
         return cloud
 
-    def register(self, points: np.ndarray, timestamps: np.ndarray | None) -> OdometryResult:
-        """As `KissOdometry.register`."""
+    def register(self, points: np.ndarray, timestamps: np.ndarray | None, guess: np.ndarray | None = None,
+                 max_correction: tuple[float, float] | None = None) -> OdometryResult:
+        """As `KissOdometry.register`. guess: the (4,4) pose to start from (default: the
+        constant-velocity prediction). max_correction: (m, deg); a registration that moves
+        farther than this from the guess is not taken: the scan is placed at the guess."""
         import small_gicp
 
+        if guess is not None:
+            self.last_delta = geometry.orthonormalize(geometry.inv(self.last_pose) @ guess)
         if wants_deskew(points, timestamps, self._deskew):
             points = to_mid_sweep(points, timestamps, self.last_delta)
         source = self._source(points)
@@ -152,8 +158,13 @@ class VgicpOdometry:
             result = small_gicp.align(self._map, source, guess, max_correspondence_distance=gate,
                                       num_threads=self._threads, max_iterations=self._iterations)
             new_pose = geometry.orthonormalize(np.asarray(result.T_target_source))
-            self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
-            covariance = step_covariance(result, new_pose)
+            moved, turned = geometry.pose_error(guess, new_pose)
+            if max_correction is not None and (moved > max_correction[0] or turned > max_correction[1]):
+                self.rejected += 1
+                new_pose = guess
+            else:
+                self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
+                covariance = step_covariance(result, new_pose)
         if source.size():
             self._map.insert(source, new_pose)
         self.last_delta = geometry.inv(self.last_pose) @ new_pose

@@ -43,6 +43,8 @@ def run_metrics(pipeline, dataset: Dataset, poses: np.ndarray, stamps: np.ndarra
         metrics["loops"]["consistency"] = pipeline.consistency.summary()
     if pipeline.noise_scales is not None:
         metrics["noise_fit"] = pipeline.noise_scales.as_dict()
+    if pipeline.map_poses is not None:  # odometry.external.refine_maps
+        metrics["map_refinement"] = {"scans": pipeline.map_poses.scans, "left_at_external": pipeline.map_poses.rejected}
     gt = dataset.gt_poses
     if gt is None or len(gt) < n:
         return metrics
