@@ -313,10 +313,12 @@ class VerificationConfig(Section):
     view_min_fitness: float = Field(0.5, ge=0, le=1, description="share of the query sweep's points that must be "
                                     "inliers for the sweeps' check to count")
     external_covariance_scale: float = Field(3.0, gt=0, description="with an external odometry (--odometry, a bag's "
-                                             "odometry topic, the Python back-end), the loop covariance is this times "
-                                             "larger: its keyframe maps are merged at that odometry's poses and carry "
-                                             "its local errors, which the registration cannot see (fitted with A-LOAM: "
-                                             "docs/results.md 24); 1: as for our own odometry")
+                                             "odometry topic, the Python back-end) and odometry.external.refine_maps "
+                                             "off, the loop covariance is this times larger: the keyframe maps are then "
+                                             "merged at that odometry's poses and carry its local errors, which the "
+                                             "registration cannot see (fitted with A-LOAM: docs/results.md 24); not "
+                                             "applied to refined maps, whose loops are as honest as our own odometry's "
+                                             "(section 27); 1: as for our own odometry")
 
 
 class PoseGraphConfig(Section):

@@ -26,6 +26,12 @@ from slam.timing import StageTimer
 logger = logging.getLogger(__name__)
 
 
+def maps_at_external_poses(config: SlamConfig, external_odometry: bool) -> bool:
+    """Whether the keyframe maps are merged at an external odometry's own poses (it feeds the run
+    and `odometry.external.refine_maps` is off): their loops take `verification.external_covariance_scale`."""
+    return external_odometry and not config.odometry.external.refine_maps
+
+
 @dataclass
 class ScanResult:
     """What one `process_scan` produced: the odometry pose, a new keyframe (or None), verified loops."""
@@ -56,7 +62,8 @@ class SlamPipeline:
         `submit_scan` can go ahead of `complete_scan`; call `close` at the end.
         verifier: what verifies loop candidates (`verification.verifier.Verifier.verify`); default
         the one `config.verification` describes. external_odometry: scans will come with an external
-        odometry's poses (`process_pose`): loops take `verification.external_covariance_scale`."""
+        odometry's poses (`process_pose`); loops take `verification.external_covariance_scale` where
+        the maps are merged at its poses (`maps_at_external_poses`)."""
         self.config = config
         self.azimuth_times = azimuth_times
         self.background_odometry = background_odometry
@@ -72,7 +79,7 @@ class SlamPipeline:
         self.external = external_odometry
         self.noise_scales = None  # pose_graph.fit_noise's NoiseScales, once fitted (`finish`)
         self.loop_closer = (LoopCloser(config.loop_closure, config.verification, self.timer, verifier,
-                                       external=external_odometry)
+                                       external=maps_at_external_poses(config, external_odometry))
                             if config.loop_closure.enabled else None)
         if session is not None and self.loop_closer is not None:
             self.loop_closer.add_map(session)

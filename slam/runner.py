@@ -15,7 +15,7 @@ from slam.config import SlamConfig, dump_config
 from slam.datasets.base import Dataset
 from slam.errors import BadScanError, DataError, SlamError
 from slam.odometry.deskew import resolve_azimuth_times
-from slam.pipeline import SlamPipeline
+from slam.pipeline import SlamPipeline, maps_at_external_poses
 from slam.results.metrics import run_metrics
 from slam.results.resume import ReplayVerifier, load_resume
 from slam.results.writer import ResultsWriter, results_dir
@@ -243,7 +243,8 @@ def run_sequence(dataset: Dataset, config: SlamConfig, output: Path | None = Non
         raise SlamError("--resume needs the results folder of the interrupted run (-o)")
     # the pipeline first: a bad descriptor or config fails before any results folder exists
     external = odometry is not None
-    replay = ReplayVerifier(get_verifier(config.verification, external=external)) if resume else None
+    replay = (ReplayVerifier(get_verifier(config.verification, external=maps_at_external_poses(config, external)))
+              if resume else None)
     pipeline = SlamPipeline(config, resolve_azimuth_times(config, dataset), session=session,
                             background_odometry=config.odometry.background and not external, verifier=replay,
                             external_odometry=external)

@@ -171,8 +171,9 @@ def test_nees_bench_recovers_the_registration_covariance_and_fits_the_model():
 
 
 def test_nees_bench_undoes_the_external_covariance_scale_of_a_run_on_an_external_odometry(tmp_path):
-    """A run on an external odometry (metrics.json names it) wrote external_covariance_scale times
-    the covariance; the bench recovers the same registration covariance C from either run."""
+    """A run on an external odometry (metrics.json names it) with maps at its poses wrote
+    external_covariance_scale times the covariance; the bench recovers the same registration
+    covariance C from every run."""
     import json
 
     import yaml
@@ -180,12 +181,14 @@ def test_nees_bench_undoes_the_external_covariance_scale_of_a_run_on_an_external
     from slam.config import VerificationConfig
 
     C = np.diag([1e-7, 2e-7, 1.5e-7, 4e-6, 3e-6, 5e-6])
-    for external in (False, True):
-        verifier = get_verifier(external=external, external_covariance_scale=3.0)
-        run = tmp_path / str(external)
+    for external, refined in ((False, False), (True, False), (True, True)):
+        # refined maps (odometry.external.refine_maps) take no scale
+        verifier = get_verifier(external=external and not refined, external_covariance_scale=3.0)
+        run = tmp_path / f"{external}{refined}"
         run.mkdir()
         ver = {**VerificationConfig().model_dump(mode="json"), "external_covariance_scale": 3.0}
-        (run / "config.yaml").write_text(yaml.safe_dump({"verification": ver}))
+        (run / "config.yaml").write_text(yaml.safe_dump({"verification": ver,
+                                                         "odometry": {"external": {"refine_maps": refined}}}))
         (run / "metrics.json").write_text(json.dumps({"odometry": {"source": "poses.txt"}} if external else {}))
         sigma = verifier.scale * (verifier.inflation(C) * C + verifier.floor)
         recovered = registration_covariances(run, [LoopError(1, 0, np.zeros(6), sigma)])[0]

@@ -145,8 +145,9 @@ def registration_covariances(results: Path, loops: list[LoopError]) -> list[np.n
     """Each loop's registration covariance C, recovered from Sigma = scale (inflation(C) C + floor)
     with the run's config (`verifier.inflation_factor`; a run without the exponent had one
     inflation; scale: external_covariance_scale for a run on an external odometry, whose
-    metrics.json names it, else 1)."""
-    ver = run_config(results).get("verification", {})
+    metrics.json names it, with its maps merged at that odometry's poses (no refine_maps), else 1)."""
+    config = run_config(results)
+    ver = config.get("verification", {})
     if "covariance_inflation" not in ver:
         raise SystemExit(f"{results}: not a run with the metric loop covariance (no verification.covariance_inflation)")
     floor = np.diag([np.radians(ver["covariance_floor_deg"]) ** 2] * 3 + [ver["covariance_floor_m"] ** 2] * 3)
@@ -154,7 +155,9 @@ def registration_covariances(results: Path, loops: list[LoopError]) -> list[np.n
     ref = ver.get("covariance_reference_m", 1.0)
     metrics = results / "metrics.json"
     external = metrics.exists() and "odometry" in json.loads(metrics.read_text())
-    scale = ver.get("external_covariance_scale", 1.0) if external else 1.0
+    # runs from before refine_maps merged their maps at the external poses
+    refined = config.get("odometry", {}).get("external", {}).get("refine_maps", False)
+    scale = ver.get("external_covariance_scale", 1.0) if external and not refined else 1.0
     return [unscale(lp.covariance / scale - floor, k, b, ref) for lp in loops]
 
 
