@@ -11,7 +11,7 @@ from slam.config import SlamConfig
 from slam.consistency import LoopConsistency
 from slam.datasets.base import Frame
 from slam.keyframes import Keyframe, KeyframeSelector
-from slam.local_maps.builders import get_local_map
+from slam.local_maps.builders import get_local_map, scan_subset
 from slam.loop_closer import LoopCloser
 from slam.loops import LoopRecord
 from slam.noise_fit import fit_chain_loops
@@ -172,13 +172,17 @@ class SlamPipeline:
             motion = geometry.inv(self.odom_poses[-1]) @ T_odom
         if motion is not None:
             points = self._deskew(points, times, motion)
-        T_map = None
+        T_map, labels, reduced = None, frame.labels, False
         if self.external and ext.refine_maps:
             if self.map_poses is None:
                 self.map_poses = MapPoseRefiner(self.config.data, self.config.odometry, ext)
+            reduction = getattr(self.local_map, "scan_reduction", None)
             with self.timer("refine_maps"):
+                if reduction is not None:  # the subset an accumulated map keeps: as good, 3x faster (section 27)
+                    keep = scan_subset(points, *reduction)
+                    points, labels, reduced = points[keep], None if labels is None else labels[keep], True
                 T_map = self.map_poses.pose(T_odom, points)
-        return self._add(index, stamp, T_odom, points, frame.labels, sigma, T_map=T_map)
+        return self._add(index, stamp, T_odom, points, labels, sigma, reduced=reduced, T_map=T_map)
 
     def _add_step(self, T_odom: np.ndarray, covariance: np.ndarray | None, source: str) -> None:
         """Compound the step from the previous scan to T_odom, with its (6,6) covariance or None (unknown)."""
