@@ -18,8 +18,9 @@ By default s_trans stays 1 (the stated translation noise) and only s_rot and s_l
 a long chain heading noise, carried through the lever arm, dwarfs the steps' own translation noise,
 so the loops hardly constrain s_trans (on KITTI 05 a free s_trans ran to its bound, docs/results.md
 section 26). The fit is used only where its model describes the loops (`NoiseScales.misfit`): the
-fitted loops' median chi2 within [0.5, 2] x chi2(6)'s median and no scale at its bound; else the
-graph keeps its stated noise. Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
+fitted loops' median chi2 within [0.5, 2] x chi2(6)'s median and no scale at its bound (the loops'
+may sit at its upper one: their noise is then negligible next to the chain's); else the graph keeps
+its stated noise. Pure numpy and scipy; `slam.pose_graph.PoseGraph.calibrate`
 takes the chain and the loops from the graph and calls `fit_chain_loops`.
 """
 from __future__ import annotations
@@ -58,9 +59,14 @@ class NoiseScales:
         """Why the fitted model does not describe the loops' residuals, so its scales must not be
         used, or None. A median chi2 far from chi2(6)'s means the residuals are not the model's
         Gaussian (a heavy tail sets the scales, the bulk lies far inside them: KITTI 00 and 05 with
-        A-LOAM, docs/results.md section 26); a scale at its bound, that the model cannot explain them."""
+        A-LOAM, docs/results.md section 26); a scale at its bound, that the model cannot explain them,
+        but for the loops' at its upper bound: their own noise is then negligible next to the chain's
+        (accurate loops on a long chain: KITTI 08 with refined maps, section 27), so the residuals
+        are the odometry's, which the fit still measures, and the loops only lose weight."""
+        bound = LOG_SCALE_BOUND * (1 - 1e-6)
         at_bound = [name for name, v in (("rotation", self.rotation), ("translation", self.translation),
-                                         ("loop", self.loop)) if abs(np.log(v)) >= LOG_SCALE_BOUND * (1 - 1e-6)]
+                                         ("loop", self.loop)) if abs(np.log(v)) >= bound
+                    and not (name == "loop" and np.log(v) > 0)]
         if at_bound:
             return f"the {', '.join(at_bound)} scale ran to its bound"
         lo, hi = CHI2_MEDIAN_BAND

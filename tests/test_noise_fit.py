@@ -147,6 +147,10 @@ def test_a_fit_whose_model_does_not_describe_the_loops_is_not_used():
     assert "median chi2" in NoiseScales(**fitted, chi2_median=1.1).misfit()  # a heavy tail set the scales
     assert "median chi2" in NoiseScales(**fitted, chi2_median=14.0).misfit()
     assert "rotation" in NoiseScales(**{**fitted, "rotation": 1e-3}, chi2_median=5.5).misfit()
+    assert "rotation" in NoiseScales(**{**fitted, "rotation": 1e3}, chi2_median=5.5).misfit()
+    assert "loop" in NoiseScales(**{**fitted, "loop": 1e-3}, chi2_median=5.5).misfit()  # loops 1000x stiffer
+    # loops 1000x looser: their own noise is negligible next to the chain's, the fit stands
+    assert NoiseScales(**{**fitted, "loop": 1e3}, chi2_median=5.5).misfit() is None
     rng = np.random.default_rng(6)
     graph, truth = _graph_with_loops(rng, stated_rot=5 * ROT)
     before = graph.poses()
