@@ -63,7 +63,10 @@ class ExternalOdometryConfig(Section):
                               "(VGICP frame-to-map, as odometry.kind vgicp, from the external odometry's step), not at "
                               "the external poses: an odometry's local errors (a heading slip) bend maps merged at its "
                               "poses, and so the loops measured on them; the graph's edges keep the external "
-                              "odometry. One VGICP registration per scan (docs/results.md section 27)")
+                              "odometry. One VGICP registration per scan (docs/results.md section 27). Turn it off "
+                              "for an odometry locally more accurate than VGICP on these scans (ground truth, a "
+                              "tightly coupled LIO) with sparse scans (32 beams or fewer): the registration then "
+                              "slides the maps along the street (up to 0.5 m on a 32-beam town, section 27)")
     refine_max_correction_m: float = Field(1.0, gt=0, description="refine_maps: a scan the registration moves "
                                            "farther than this from the external step stays at the external step")
     refine_max_correction_deg: float = Field(2.0, gt=0, description="... or turns more than this (deg)")

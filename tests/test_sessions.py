@@ -137,7 +137,9 @@ def test_second_session_is_placed_in_the_first_sessions_map(sessions, world):
 
 # Single raw scans of this small 32-beam world: PSE-Match on the geometric segmenter does not find
 # them (issue 21), Scan Context does; the test is about relocalization itself, not the descriptor.
-RAW_SCANS = load_config(None, loop_closure={"descriptor": "scan-context"})
+# The map is made with ground-truth odometry, so its local maps stay at those poses (refine_maps off):
+# re-registered on these sparse scans they slide along the street by up to 0.5 m (docs/results.md 27).
+RAW_SCANS = load_config(None, loop_closure={"descriptor": "scan-context"}, odometry={"external": {"refine_maps": False}})
 
 
 @pytest.fixture(scope="module")
