@@ -178,7 +178,7 @@ class SlamPipeline:
                 self.map_poses = MapPoseRefiner(self.config.data, self.config.odometry, ext)
             reduction = getattr(self.local_map, "scan_reduction", None)
             with self.timer("refine_maps"):
-                if reduction is not None:  # the subset an accumulated map keeps: as good, 3x faster (section 27)
+                if reduction is not None:  # the subset an accumulated map keeps: 3x faster, as good on KITTI 08 (docs 27)
                     keep = scan_subset(points, *reduction)
                     points, labels, reduced = points[keep], None if labels is None else labels[keep], True
                 T_map = self.map_poses.pose(T_odom, points)
