@@ -213,8 +213,7 @@ class SlamPipeline:
         result = ScanResult(index, T_odom, points, sigma)
         if self.selector.is_keyframe(T_odom):
             self.selector.accept(T_odom)
-            result.keyframe = self._new_keyframe(index, stamp, T_odom)
-            result.keyframe.T_map = T_map
+            result.keyframe = self._new_keyframe(index, stamp, T_odom, T_map)
         for _ in range(1 + (self._leading_skips if not self.odom_poses else 0)):
             self.odom_poses.append(T_odom)
             self.scan_keyframe.append(len(self.keyframes) - 1)
@@ -272,10 +271,11 @@ class SlamPipeline:
         self.scan_keyframe.append(len(self.keyframes) - 1)
         return True
 
-    def _new_keyframe(self, index: int, stamp: float, T_odom: np.ndarray) -> Keyframe:
-        """Add the keyframe to the graph now; its local map (and loop search) waits for later scans."""
+    def _new_keyframe(self, index: int, stamp: float, T_odom: np.ndarray, T_map: np.ndarray | None = None) -> Keyframe:
+        """Add the keyframe to the graph now; its local map (and loop search) waits for later scans.
+        T_map: the pose its local map is merged at, where it is not T_odom (`Keyframe.T_map`)."""
         kf = Keyframe(self.first_id + len(self.keyframes), index, stamp, T_odom.copy(),
-                      travelled=self.local_map.travelled)
+                      travelled=self.local_map.travelled, T_map=T_map)
         self._pending.append((kf, self.local_map.travelled))
         with self.timer("graph_update"):
             if self.keyframes:
