@@ -112,6 +112,14 @@ class OdometryConfig(Section):
     max_num_iterations: int = Field(500, description="kiss-icp: ICP iterations at most")
     convergence_criterion: float = Field(1e-4, description="kiss-icp: ICP stops below this update")
     max_num_threads: int = Field(0, description="registration threads (0: all cores for kiss-icp, 1 for vgicp)")
+    kiss_icp_drift_rot_deg_per_sqrt_m: float | None = Field(
+        None, gt=0, description="kiss-icp: a drift model for its keyframe edges (KISS-ICP gives no Hessian; off by "
+        "default, the fixed pose_graph.odom_* model then): a random walk, rotation sigma (deg, per axis) = this times "
+        "sqrt(metres travelled, at least 0.5). 0.017 (with kiss_icp_drift_trans_m_per_sqrt_m 0.03) is KISS-ICP's "
+        "typical drift: honest edges on towns, but KISS-ICP slips of a few degrees in dense vegetation are far outside "
+        "it and the gate then takes no loop at all (docs/results.md section 28)")
+    kiss_icp_drift_trans_m_per_sqrt_m: float | None = Field(
+        None, gt=0, description="kiss-icp: ... translation sigma (m, per axis) per sqrt(metre)")
     num_neighbors: int = Field(10, ge=3, description="vgicp: neighbours for each source point's covariance")
     vgicp_max_iterations: int = Field(20, ge=1, description="vgicp: Gauss-Newton iterations at most")
     map_horizon: int = Field(100, ge=1, description="vgicp: map voxels unseen for this many scans are dropped")
@@ -329,17 +337,18 @@ class PoseGraphConfig(Section):
         "registration", description="noise of the keyframe edges of our odometry (odometry.kind). registration: each "
         "scan's step covariance from its VGICP registration (residual variance times the inverse Hessian, as a "
         "loop's), times odometry_covariance_inflation, compounded along the edge with the adjoint; kiss-icp gives "
-        "no Hessian and takes the fixed model (odom_*). model: the fixed model on every edge. External odometry "
+        "no Hessian and takes the fixed model (odom_*), or its drift model when set (odometry.kiss_icp_drift_*). model: "
+        "the fixed model on every edge. External odometry "
         "uses its own covariances either way (odometry.external.use_covariance)")
     odometry_covariance_inflation: float = Field(
         17.0, gt=0, description="registration: the step covariance is this times the one the residuals give (they "
         "are correlated, and the map the scan is registered to has errors of its own); fitted so that the "
         "odometry edges' NEES is 6 on towns 1 and 3 (slam.bench.nees)")
     odom_trans_sigma_m: float = Field(0.05, gt=0, description="fixed model: odometry translation sigma per keyframe "
-                                      "edge (floor; set for KISS-ICP, not fitted). Every edge's with odometry_covariance "
-                                      "model, and the fallback where the odometry gives no covariance (kiss-icp, a "
-                                      "failed registration, a skipped scan, external poses without covariances when "
-                                      "odometry.external.drift_* is null)")
+                                      "edge (floor; a guess, not fitted). Every edge's with odometry_covariance "
+                                      "model, and the fallback where the odometry gives no covariance (a failed "
+                                      "registration, a skipped scan; kiss-icp when odometry.kiss_icp_drift_* is null, "
+                                      "external poses without covariances when odometry.external.drift_* is null)")
     odom_trans_sigma_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")
     odom_rot_sigma_deg: float = Field(0.05, gt=0, description="fixed model: odometry rotation sigma per edge (floor)")
     odom_rot_sigma_deg_per_m: float = Field(0.02, ge=0, description="fixed model: ... plus this much per metre travelled")

@@ -19,7 +19,7 @@ from slam.odometry.deskew import sweep_times, to_mid_sweep, wants_deskew
 from slam.odometry.edges import EdgeCovariance, OdometryEdge
 from slam.odometry.refine import MapPoseRefiner
 from slam.odometry.worker import get_odometry_worker
-from slam.pose_graph import PoseGraph, external_edge_information, odometry_information
+from slam.pose_graph import PoseGraph, external_edge_information, own_edge_information
 from slam.session import Session
 from slam.timing import StageTimer
 
@@ -295,22 +295,25 @@ class SlamPipeline:
 
     def _odometry_information(self, T_rel: np.ndarray, from_scan: int, to_scan: int) -> np.ndarray:
         """The edge's information: the inverse of the compounded step covariances when every step had
-        one, else, for external poses, the drift model (sigma = rate * sqrt(distance), per axis;
-        odometry.external.drift_*) and otherwise the fixed noise model (sigma = floor + rate *
-        distance, per axis); divided by jump_sigma_scale^2 when the odometry jumped on the way. Kept
-        in `odometry_edges`."""
+        one, else a drift model (sigma = rate * sqrt(distance), per axis: an external odometry's,
+        odometry.external.drift_*, or kiss-icp's, odometry.kiss_icp_drift_*) and otherwise the fixed
+        noise model (sigma = floor + rate * distance, per axis); divided by jump_sigma_scale^2 when
+        the odometry jumped on the way. Kept in `odometry_edges`."""
         pg, ext = self.config.pose_graph, self.config.odometry.external
         info, source = self._steps.information(), self._step_source
         if info is None:
-            if source == "registration" and pg.odometry_covariance == "registration" and not self._said_fallback:
-                self._said_fallback = True
-                logger.info("keyframe edge from scan %d: the %s odometry gave a step no covariance (kiss-icp has no "
-                            "Hessian; or a registration failed): such edges take the fixed pose_graph.odom_* model",
-                            from_scan, self.config.odometry.kind)
             if source == "external":  # poses without covariances: the drift model, else the fixed one
                 info, source = external_edge_information(self.config, T_rel)
             else:
-                info, source = odometry_information(pg, T_rel), "model"
+                said = source == "registration" and pg.odometry_covariance == "registration"
+                info, source = own_edge_information(self.config, T_rel)  # kiss-icp's drift model, else the fixed one
+                if said and not self._said_fallback:
+                    self._said_fallback = True
+                    model = ("kiss-icp's drift model (odometry.kiss_icp_drift_*)" if source == "drift"
+                             else "the fixed pose_graph.odom_* model")
+                    logger.info("keyframe edge from scan %d: the %s odometry gave a step no covariance (kiss-icp has "
+                                "no Hessian; or a registration failed): such edges take %s",
+                                from_scan, self.config.odometry.kind, model)
         if self._jumped:
             self.jumps += 1
             info = info / ext.jump_sigma_scale**2

@@ -65,22 +65,44 @@ def odometry_information(config, T_rel: np.ndarray) -> np.ndarray:
     return sigmas_to_information(rot, trans)
 
 
-def drift_information(external, T_rel: np.ndarray) -> np.ndarray | None:
-    """The noise of a keyframe edge of an external odometry without covariances (external:
-    ExternalOdometryConfig): a random walk, per axis sigma = rate * sqrt(distance travelled, at least
-    drift_min_distance_m), as a diagonal (6,6) information; None when the drift model is off (either
-    rate null): the caller then takes the fixed model (`odometry_information`)."""
-    rot, trans = external.drift_rot_deg_per_sqrt_m, external.drift_trans_m_per_sqrt_m
-    if rot is None or trans is None:
+KISS_ICP_MIN_DISTANCE_M = 0.5  # KISS-ICP's drift model (odometry.kiss_icp_drift_*): a shorter edge counts as this long
+
+
+def random_walk_information(rot_deg: float | None, trans_m: float | None, min_distance_m: float,
+                            T_rel: np.ndarray) -> np.ndarray | None:
+    """The noise of a keyframe edge under a drift model: a random walk, per axis sigma = rate *
+    sqrt(distance travelled, at least min_distance_m), rot_deg (deg) and trans_m (m) per sqrt(m),
+    as a diagonal (6,6) information; None when the model is off (either rate None): the caller then
+    takes the fixed model (`odometry_information`)."""
+    if rot_deg is None or trans_m is None:
         return None
-    root = np.sqrt(max(float(np.linalg.norm(np.asarray(T_rel)[:3, 3])), external.drift_min_distance_m))
-    return sigmas_to_information(np.radians(rot) * root, trans * root)
+    root = np.sqrt(max(float(np.linalg.norm(np.asarray(T_rel)[:3, 3])), min_distance_m))
+    return sigmas_to_information(np.radians(rot_deg) * root, trans_m * root)
+
+
+def drift_information(external, T_rel: np.ndarray) -> np.ndarray | None:
+    """The drift model of an external odometry without covariances (external:
+    ExternalOdometryConfig, its drift_* rates; `random_walk_information`)."""
+    return random_walk_information(external.drift_rot_deg_per_sqrt_m, external.drift_trans_m_per_sqrt_m,
+                                   external.drift_min_distance_m, T_rel)
 
 
 def external_edge_information(config, T_rel: np.ndarray) -> tuple[np.ndarray, str]:
     """(information, source) of a keyframe edge of an external odometry that gave no covariance
     (config: SlamConfig): the drift model ("drift") when set, else the fixed model ("model")."""
     info = drift_information(config.odometry.external, T_rel)
+    return (odometry_information(config.pose_graph, T_rel), "model") if info is None else (info, "drift")
+
+
+def own_edge_information(config, T_rel: np.ndarray) -> tuple[np.ndarray, str]:
+    """(information, source) of a keyframe edge of our odometry whose steps gave no covariance
+    (config: SlamConfig): kiss-icp's drift model (odometry.kiss_icp_drift_*, "drift") when set, the
+    odometry is kiss-icp and pose_graph.odometry_covariance is "registration", else (and for a vgicp
+    step without one: a failed registration, a skipped scan) the fixed model ("model")."""
+    odom = config.odometry
+    kiss = odom.kind == "kiss-icp" and config.pose_graph.odometry_covariance == "registration"
+    info = None if not kiss else random_walk_information(
+        odom.kiss_icp_drift_rot_deg_per_sqrt_m, odom.kiss_icp_drift_trans_m_per_sqrt_m, KISS_ICP_MIN_DISTANCE_M, T_rel)
     return (odometry_information(config.pose_graph, T_rel), "model") if info is None else (info, "drift")
 
 

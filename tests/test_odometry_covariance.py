@@ -140,6 +140,9 @@ def test_vgicp_edges_come_from_the_registration_and_scale_with_the_inflation(box
         assert not np.allclose(a.information, m.information, rtol=0.5)
 
 
+KISS_DRIFT = {"kind": "kiss-icp", "kiss_icp_drift_rot_deg_per_sqrt_m": 0.017, "kiss_icp_drift_trans_m_per_sqrt_m": 0.03}
+
+
 def test_kiss_icp_takes_the_fixed_model_and_says_so(box_frames, caplog):
     with caplog.at_level(logging.INFO, logger="slam.pipeline"):
         kiss = _run(box_frames, odometry={"kind": "kiss-icp"})
@@ -148,6 +151,24 @@ def test_kiss_icp_takes_the_fixed_model_and_says_so(box_frames, caplog):
         np.testing.assert_allclose(info, odometry_information(kiss.config.pose_graph, T))
     said = [r for r in caplog.records if "fixed pose_graph.odom_* model" in r.getMessage()]
     assert len(said) == 1 and "kiss-icp" in said[0].getMessage()
+
+
+def test_kiss_icp_drift_model_gives_a_random_walk_and_says_so(box_frames, caplog):
+    """With odometry.kiss_icp_drift_* set, KISS-ICP's edges get sigma = rate * sqrt(distance), not
+    the fixed model, and the log says which; odometry_covariance "model" still means the fixed model."""
+    with caplog.at_level(logging.INFO, logger="slam.pipeline"):
+        kiss = _run(box_frames, odometry=dict(KISS_DRIFT))
+    assert {e.source for e in kiss.odometry_edges} == {"drift"}
+    for e, (_, _, T, info) in zip(kiss.odometry_edges, kiss._edges):
+        root = np.sqrt(max(np.linalg.norm(T[:3, 3]), 0.5))
+        sigmas = np.r_[[np.radians(0.017) * root] * 3, [0.03 * root] * 3]
+        np.testing.assert_allclose(np.diag(info) ** -0.5, sigmas)
+        np.testing.assert_allclose(e.information, info)
+        assert not np.allclose(info, odometry_information(kiss.config.pose_graph, T), rtol=0.5)
+    said = [r for r in caplog.records if "kiss_icp_drift" in r.getMessage()]
+    assert len(said) == 1 and "kiss-icp" in said[0].getMessage()
+    model = _run(box_frames, odometry=dict(KISS_DRIFT), odometry_covariance="model")
+    assert {e.source for e in model.odometry_edges} == {"model"}
 
 
 def test_a_skipped_scan_puts_its_edge_on_the_fixed_model(box_frames):
