@@ -6,7 +6,7 @@ from typing import Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from scipy.spatial.transform import Rotation
 
 from slam import geometry
@@ -127,6 +127,13 @@ class OdometryConfig(Section):
                              "back-end (same poses; the two share the cores instead of taking turns)")
     max_ahead: int = Field(8, ge=1, description="... at most this many scans ahead of the back-end")
     external: ExternalOdometryConfig = ExternalOdometryConfig()
+
+    @model_validator(mode="after")
+    def _kiss_icp_drift_both_or_neither(self) -> "OdometryConfig":
+        if (self.kiss_icp_drift_rot_deg_per_sqrt_m is None) != (self.kiss_icp_drift_trans_m_per_sqrt_m is None):
+            raise ValueError("kiss_icp_drift_rot_deg_per_sqrt_m and kiss_icp_drift_trans_m_per_sqrt_m go together: "
+                             "set both (the drift model) or neither (the fixed pose_graph.odom_* model)")
+        return self
 
 
 class KeyframeConfig(Section):

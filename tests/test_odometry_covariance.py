@@ -169,6 +169,8 @@ def test_kiss_icp_drift_model_gives_a_random_walk_and_says_so(box_frames, caplog
     assert len(said) == 1 and "kiss-icp" in said[0].getMessage()
     model = _run(box_frames, odometry=dict(KISS_DRIFT), odometry_covariance="model")
     assert {e.source for e in model.odometry_edges} == {"model"}
+    with pytest.raises(ConfigError, match="go together"):
+        load_config(odometry={"kind": "kiss-icp", "kiss_icp_drift_rot_deg_per_sqrt_m": 0.017})
 
 
 def test_a_skipped_scan_puts_its_edge_on_the_fixed_model(box_frames):
