@@ -63,13 +63,21 @@ class ExternalOdometryConfig(Section):
                               "(VGICP frame-to-map, as odometry.kind vgicp, from the external odometry's step), not at "
                               "the external poses: an odometry's local errors (a heading slip) bend maps merged at its "
                               "poses, and so the loops measured on them; the graph's edges keep the external "
-                              "odometry. One VGICP registration per scan (docs/results.md section 27). Turn it off "
-                              "for an odometry locally more accurate than VGICP on these scans (ground truth, a "
-                              "tightly coupled LIO) with sparse scans (32 beams or fewer): the registration then "
-                              "slides the maps along the street (up to 0.5 m on a 32-beam town, section 27)")
+                              "odometry. One VGICP registration per scan (docs/results.md section 27). For an odometry "
+                              "locally more accurate than VGICP on these scans (ground truth, a tightly coupled LIO) "
+                              "with sparse scans (32 beams or fewer) the registration slides the maps along the street "
+                              "(up to 0.5 m on a 32-beam town, section 27): set refine_weak_ratio (3) there, or turn "
+                              "this off")
     refine_max_correction_m: float = Field(1.0, gt=0, description="refine_maps: a scan the registration moves "
                                            "farther than this from the external step stays at the external step")
     refine_max_correction_deg: float = Field(2.0, gt=0, description="... or turns more than this (deg)")
+    refine_weak_ratio: float | None = Field(None, gt=1, description="refine_maps: take the registration's "
+                                            "translation only along the directions it constrains well (sigma under "
+                                            "this times the best-constrained direction's), the external step along "
+                                            "the others (a street a sparse scan barely fixes; rotation is always the "
+                                            "registration's); None: every direction. 3 keeps a locally exact odometry's "
+                                            "maps from sliding on a 32-beam town (largest loop error 1.20 -> 0.74 m) "
+                                            "and costs A-LOAM on KITTI paths 2-4 % of ATE (docs/results.md section 28)")
     extrinsic: list[float] | None = Field(
         None, description="bag odometry: T_base_lidar, the LiDAR's pose in the frame the odometry poses "
         "(its child frame, e.g. base_link), as x y z roll pitch yaw (m, rad; R = Rz(yaw) Ry(pitch) Rx(roll), "

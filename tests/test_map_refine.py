@@ -89,3 +89,33 @@ def test_pipeline_merges_maps_at_the_refined_poses_and_keeps_the_external_ones(w
     i, j = kfs.index(before), kfs.index(after)
     error = _turn_error(own, gt[[kf.scan for kf in kfs]], i, j)
     assert (error < 0.3) if refine else (error == pytest.approx(SLIP_DEG, abs=0.01)), (error, before.scan, after.scan)
+
+
+def test_translation_is_kept_at_the_guess_where_the_registration_is_weak():
+    """Along a direction whose sigma is over weak_ratio times the best one, the scan stays at the guess;
+    along well-constrained directions, and in rotation, the registration's pose is taken."""
+    from slam.odometry.kinds import _keep_guess_where_weak
+
+    guess = geometry.make(geometry.rot_z(0.3), [5.0, -2.0, 0.5])
+    turn = geometry.rot_z(np.radians(0.5))
+    T = guess @ geometry.make(turn, [0.30, 0.04, 0.02])  # the registration moved it mostly along x
+    axes = Rotation.from_euler("z", 0.3).as_matrix()  # the covariance's axes need not be the frame's
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = np.eye(3) * 1e-6
+    cov[3:, 3:] = axes @ np.diag([0.02, 0.002, 0.001]) ** 2 @ axes.T
+    kept = geometry.inv(guess) @ _keep_guess_where_weak(guess, T, cov, ratio=3.0)
+    t = axes.T @ kept[:3, 3]  # in the covariance's axes
+    want = axes.T @ np.array([0.30, 0.04, 0.02])
+    assert t[0] == pytest.approx(0.0, abs=1e-9)  # sigma 20 mm > 3 x 1 mm: weak, left at the guess
+    assert t[1:] == pytest.approx(want[1:], abs=1e-9)  # 2 mm and 1 mm: taken
+    np.testing.assert_allclose(kept[:3, :3], turn, atol=1e-9)  # rotation from the registration
+    every = geometry.inv(guess) @ _keep_guess_where_weak(guess, T, cov, ratio=30.0)  # nothing weak
+    np.testing.assert_allclose(every, geometry.inv(guess) @ T, atol=1e-9)
+
+
+def test_weak_ratio_keeps_a_refined_slip_undone(world):
+    """With refine_weak_ratio the heading slip is still undone (rotation is always the registration's)."""
+    _, points, gt = world
+    external = _slipped(gt)
+    refined, _ = _refined(points, external, refine_weak_ratio=2.0)
+    assert _turn_error(refined, gt, SLIP_AT - 5, SLIP_AT + 5) < 0.3

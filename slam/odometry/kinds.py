@@ -136,10 +136,14 @@ class VgicpOdometry:
         return cloud
 
     def register(self, points: np.ndarray, timestamps: np.ndarray | None, guess: np.ndarray | None = None,
-                 max_correction: tuple[float, float] | None = None) -> OdometryResult:
+                 max_correction: tuple[float, float] | None = None,
+                 weak_ratio: float | None = None) -> OdometryResult:
         """As `KissOdometry.register`. guess: the (4,4) pose to start from (default: the
         constant-velocity prediction). max_correction: (m, deg); a registration that moves
-        farther than this from the guess is not taken: the scan is placed at the guess."""
+        farther than this from the guess is not taken: the scan is placed at the guess.
+        weak_ratio: the registration's translation is taken only along the directions it
+        constrains well (sigma, from its covariance, under weak_ratio times the best-constrained
+        direction's); along the others the scan stays at the guess (`_keep_guess_where_weak`)."""
         import small_gicp
 
         if guess is not None:
@@ -163,8 +167,10 @@ class VgicpOdometry:
                 self.rejected += 1
                 new_pose = guess
             else:
-                self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
                 covariance = step_covariance(result, new_pose)
+                if weak_ratio is not None and covariance is not None:
+                    new_pose = _keep_guess_where_weak(guess, new_pose, covariance, weak_ratio)
+                self._threshold.update_model_deviation(geometry.inv(guess) @ new_pose)
         if source.size():
             self._map.insert(source, new_pose)
         self.last_delta = geometry.inv(self.last_pose) @ new_pose
@@ -180,6 +186,21 @@ class VgicpOdometry:
                 self._map.insert(source, T)
         if scans:
             self.last_pose, self.last_delta = _last_motion(scans)
+
+
+def _keep_guess_where_weak(guess: np.ndarray, T: np.ndarray, covariance: np.ndarray, ratio: float) -> np.ndarray:
+    """T with its translation from the guess (in the guess's frame) kept only along the eigen-
+    directions of the (6,6) covariance's translation block whose sigma is under ratio times the
+    smallest: along a street a sparse scan's registration is weak, and frame-to-map it slides there
+    (docs/results.md section 28)."""
+    values, vectors = np.linalg.eigh(0.5 * (covariance[3:, 3:] + covariance[3:, 3:].T))
+    sigma = np.sqrt(np.maximum(values, 0.0))
+    D = geometry.inv(guess) @ T
+    t = D[:3, 3].copy()
+    for i in np.flatnonzero(sigma > ratio * max(sigma.min(), 1e-12)):
+        t -= (t @ vectors[:, i]) * vectors[:, i]
+    D[:3, 3] = t
+    return geometry.orthonormalize(guess @ D)
 
 
 def step_covariance(result, T: np.ndarray) -> np.ndarray | None:

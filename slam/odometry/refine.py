@@ -22,6 +22,7 @@ class MapPoseRefiner:
     def __init__(self, data: DataConfig, odometry: OdometryConfig, external: ExternalOdometryConfig):
         self._vgicp = VgicpOdometry(data, odometry)
         self._max_correction = (external.refine_max_correction_m, external.refine_max_correction_deg)
+        self._weak_ratio = external.refine_weak_ratio
         self._last_external: np.ndarray | None = None
         self.scans = 0
 
@@ -38,4 +39,5 @@ class MapPoseRefiner:
             self._vgicp.last_pose @ geometry.inv(self._last_external) @ T_external
         self._last_external = np.asarray(T_external, float).copy()
         self.scans += 1
-        return self._vgicp.register(points, None, guess=guess, max_correction=self._max_correction).T_world_scan
+        return self._vgicp.register(points, None, guess=guess, max_correction=self._max_correction,
+                                    weak_ratio=self._weak_ratio).T_world_scan
