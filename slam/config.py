@@ -75,9 +75,10 @@ class ExternalOdometryConfig(Section):
                                             "translation only along the directions it constrains well (sigma under "
                                             "this times the best-constrained direction's), the external step along "
                                             "the others (a street a sparse scan barely fixes; rotation is always the "
-                                            "registration's); None: every direction. 3 keeps a locally exact odometry's "
-                                            "maps from sliding on a 32-beam town (largest loop error 1.20 -> 0.74 m) "
-                                            "and costs A-LOAM on KITTI paths 2-4 % of ATE (docs/results.md section 28)")
+                                            "registration's); None: every direction. Keeps a locally exact odometry's "
+                                            "maps from sliding on sparse scans; on dense ones it leaves an odometry's "
+                                            "errors along their weaker directions in the maps (docs/results.md section 28, "
+                                            "where 3 was measured)")
     extrinsic: list[float] | None = Field(
         None, description="bag odometry: T_base_lidar, the LiDAR's pose in the frame the odometry poses "
         "(its child frame, e.g. base_link), as x y z roll pitch yaw (m, rad; R = Rz(yaw) Ry(pitch) Rx(roll), "
@@ -123,9 +124,9 @@ class OdometryConfig(Section):
     kiss_icp_drift_rot_deg_per_sqrt_m: float | None = Field(
         None, gt=0, description="kiss-icp: a drift model for its keyframe edges (KISS-ICP gives no Hessian; off by "
         "default, the fixed pose_graph.odom_* model then): a random walk, rotation sigma (deg, per axis) = this times "
-        "sqrt(metres travelled, at least 0.5). 0.017 (with kiss_icp_drift_trans_m_per_sqrt_m 0.03) is KISS-ICP's "
-        "typical drift: honest edges on towns, but KISS-ICP slips of a few degrees in dense vegetation are far outside "
-        "it and the gate then takes no loop at all (docs/results.md section 28)")
+        "sqrt(metres travelled, at least 0.5). docs/results.md section 28 has KISS-ICP's typical rates: honest edges on "
+        "towns, but KISS-ICP's slips of a few degrees in dense vegetation are far outside them and the gate then "
+        "takes no loop at all")
     kiss_icp_drift_trans_m_per_sqrt_m: float | None = Field(
         None, gt=0, description="kiss-icp: ... translation sigma (m, per axis) per sqrt(metre)")
     num_neighbors: int = Field(10, ge=3, description="vgicp: neighbours for each source point's covariance")
