@@ -74,6 +74,26 @@ def test_backend_removes_external_odometry_drift(backend_run, world):
         assert metres < 1.5 and degrees < 5.0
 
 
+def test_refined_maps_that_keep_the_external_step_where_weak_give_loops_within_the_wrong_loop_bound(world):
+    """odometry.external.refine_weak_ratio: on this sparse town the registration's translation along the
+    street is weak and the default refined maps slide there (the 1.5 m bound above); keeping the
+    external step along such directions keeps every loop within 1 m of the truth (docs/results.md 28)."""
+    odometry = drifted(world.gt_poses)
+    backend = LoopClosureBackend(load_config(odometry={"external": {"refine_weak_ratio": 3.0}}))
+    stamps = world.stamps()
+    for i in range(len(world)):
+        frame = world[i]
+        backend.add(stamps[i], frame.points, odometry[i], labels=frame.labels)
+    backend.finish()
+    accepted = [loop for loop in backend.loops if loop.accepted]
+    assert len(accepted) >= 10
+    for loop in accepted:
+        truth = geometry.inv(world.gt_poses[loop.match_scan]) @ world.gt_poses[loop.query_scan]
+        metres, degrees = geometry.pose_error(truth, loop.T_match_query)
+        assert metres < 1.0 and degrees < 5.0, (loop.query_scan, loop.match_scan, metres, degrees)
+    assert ate(world.gt_poses, backend.trajectory()).trans.rmse < 0.3 * ate(world.gt_poses, odometry).trans.rmse
+
+
 def test_backend_loops_take_the_external_covariance_scale_on_unrefined_maps():
     """The back-end is fed an external odometry's poses: where its maps are merged at them
     (refine_maps off) its loops' covariance is scaled for it; refined maps' loops are not."""
