@@ -42,16 +42,31 @@ def world(tmp_path_factory):
     return get_dataset("kitti", root, sequence="00")
 
 
-@pytest.fixture(scope="module")
-def backend_run(world):
+def _run_backend(world, config=None):
+    """The back-end fed the whole world with the drifted odometry: (backend, odometry)."""
     odometry = drifted(world.gt_poses)
-    backend = LoopClosureBackend()
+    backend = LoopClosureBackend(config)
     stamps = world.stamps()
     for i in range(len(world)):
         frame = world[i]
         backend.add(stamps[i], frame.points, odometry[i], labels=frame.labels)
     backend.finish()
     return backend, odometry
+
+
+def _loop_errors(backend, world) -> list[tuple[int, int, float, float]]:
+    """(query scan, match scan, metres, degrees) of each accepted loop against the truth."""
+    out = []
+    for loop in backend.loops:
+        if loop.accepted:
+            truth = geometry.inv(world.gt_poses[loop.match_scan]) @ world.gt_poses[loop.query_scan]
+            out.append((loop.query_scan, loop.match_scan, *geometry.pose_error(truth, loop.T_match_query)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def backend_run(world):
+    return _run_backend(world)
 
 
 def test_backend_removes_external_odometry_drift(backend_run, world):
@@ -66,11 +81,10 @@ def test_backend_removes_external_odometry_drift(backend_run, world):
     fitted = backend.pipeline.noise_scales
     assert (fitted is not None and fitted.loops >= 10) == (len(accepted) >= backend.config.pose_graph.fit_noise_min_loops)
     # every accepted loop measures the true relative pose; on this sparse 32-beam town the refined maps
-    # (odometry.external.refine_maps) slide along the street by up to 0.4 m where this odometry's steps
-    # are exact but for the heading bias: largest loop error 1.17 m, 0.85 m with the maps at its poses
-    for loop in accepted:
-        truth = geometry.inv(world.gt_poses[loop.match_scan]) @ world.gt_poses[loop.query_scan]
-        metres, degrees = geometry.pose_error(truth, loop.T_match_query)
+    # (odometry.external.refine_maps) slide along the street where this odometry's steps are exact but
+    # for the heading bias: the largest loop error is over 1 m, under it with the maps at its poses
+    # (docs/results.md 27, 28)
+    for _, _, metres, degrees in _loop_errors(backend, world):
         assert metres < 1.5 and degrees < 5.0
 
 
@@ -78,19 +92,11 @@ def test_refined_maps_that_keep_the_external_step_where_weak_give_loops_within_t
     """odometry.external.refine_weak_ratio: on this sparse town the registration's translation along the
     street is weak and the default refined maps slide there (the 1.5 m bound above); keeping the
     external step along such directions keeps every loop within 1 m of the truth (docs/results.md 28)."""
-    odometry = drifted(world.gt_poses)
-    backend = LoopClosureBackend(load_config(odometry={"external": {"refine_weak_ratio": 3.0}}))
-    stamps = world.stamps()
-    for i in range(len(world)):
-        frame = world[i]
-        backend.add(stamps[i], frame.points, odometry[i], labels=frame.labels)
-    backend.finish()
-    accepted = [loop for loop in backend.loops if loop.accepted]
-    assert len(accepted) >= 10
-    for loop in accepted:
-        truth = geometry.inv(world.gt_poses[loop.match_scan]) @ world.gt_poses[loop.query_scan]
-        metres, degrees = geometry.pose_error(truth, loop.T_match_query)
-        assert metres < 1.0 and degrees < 5.0, (loop.query_scan, loop.match_scan, metres, degrees)
+    backend, odometry = _run_backend(world, load_config(odometry={"external": {"refine_weak_ratio": 3.0}}))
+    errors = _loop_errors(backend, world)
+    assert len(errors) >= 10
+    for query, match, metres, degrees in errors:
+        assert metres < 1.0 and degrees < 5.0, (query, match, metres, degrees)
     assert ate(world.gt_poses, backend.trajectory()).trans.rmse < 0.3 * ate(world.gt_poses, odometry).trans.rmse
 
 
