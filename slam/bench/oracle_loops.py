@@ -44,13 +44,10 @@ GRID_LOOP = (0.2, 1.0)
 
 def sqrt_model(rot_deg, trans_m):
     """Edge information of a random walk: sigmas rot_deg (deg) and trans_m (m) per sqrt(m) travelled
-    (at least 0.1 m): the pipeline's drift model (`slam.pose_graph.drift_information`) at these rates."""
-    from slam.config import ExternalOdometryConfig
-    from slam.pose_graph import drift_information
+    (at least 0.1 m): the pipeline's drift model (`slam.pose_graph.random_walk_information`) at these rates."""
+    from slam.pose_graph import random_walk_information
 
-    ext = ExternalOdometryConfig(drift_rot_deg_per_sqrt_m=rot_deg, drift_trans_m_per_sqrt_m=trans_m,
-                                 drift_min_distance_m=0.1)
-    return lambda T: drift_information(ext, T)
+    return lambda T: random_walk_information(rot_deg, trans_m, 0.1, T)
 
 
 def solve(gt, odo, nodes, loops, information, loop_m, loop_deg):
@@ -156,13 +153,12 @@ def main() -> None:
         loops = revisit_loops(gt, nodes, args.radius)
         base = ate(gt[nodes], odo[nodes]).trans.rmse
         if args.pipeline and args.grid:
-            from slam.pose_graph import drift_information
+            from slam.pose_graph import random_walk_information
 
+            least = config.odometry.external.drift_min_distance_m
             for r in GRID_ROT:
                 for t in GRID_TRANS:
-                    ext = config.odometry.external.model_copy(
-                        update={"drift_rot_deg_per_sqrt_m": r, "drift_trans_m_per_sqrt_m": t})
-                    err = solve(gt, odo, nodes, loops, lambda T: drift_information(ext, T), *GRID_LOOP)
+                    err = solve(gt, odo, nodes, loops, lambda T: random_walk_information(r, t, least, T), *GRID_LOOP)
                     grid.setdefault((r, t), []).append(err / base)
             print(f"{seq}: A-LOAM ATE {base:.2f} m; ratios " + " ".join(f"{r}/{t}: {v[-1]:.2f}" for (r, t), v in grid.items()),
                   flush=True)
