@@ -243,6 +243,11 @@ class PseMatchScConfig(Section):
                               "loopclosure/bev.py: the grids of the two maps' points above the ground, correlated at "
                               "the best shift, the query turned by the yaw estimate); it neither re-ranks nor decides "
                               "what is verified (max_descriptor_distance, on the distance); 0: off")
+    sc_shifts_m: tuple[float, ...] = Field(
+        (3.0, 6.0, 9.0), description="pse-match-sc: Scan Context's part also compares the query with each "
+                                     "candidate seen from virtual origins this far (m) ahead of and behind it along "
+                                     "its heading, and keeps the best (a place passed a few metres further along the "
+                                     "road); empty: off")
 
 
 class LoopClosureConfig(Section):

@@ -55,3 +55,23 @@ def test_rescore_adds_the_bev_term_only_where_it_can():
     off = get_descriptor("pse-match-sc", bev_weight=0.0)
     assert off.rescore(dq, dm, 0.4, 2.0) == 0.4
     assert off.describe(LocalMap(_seen(world, np.eye(4)))).extra.size == dm.extra.size - bev.SIZE * bev.SIZE
+
+
+def test_descriptions_saved_without_shifts_still_parse_and_compare():
+    """A session saved before pse-match-sc's Scan Context part had shifts (one matrix, with or
+    without the grid) still parses: its grid is found, and the distance to it is the one the old
+    descriptor gave."""
+    from loopclosure.descriptors.base import get_descriptor
+
+    world = make_scene(2)
+    new, old = get_descriptor("pse-match-sc"), get_descriptor("pse-match-sc", sc_shifts_m=())
+    assert new.sc.num_matrices == 7 and old.sc.num_matrices == 1
+    seen_q = LocalMap(_seen(world, geometry.make(geometry.rot_z(2.0), [4.0, 2.0, 0.0])))
+    dm = old.describe(LocalMap(_seen(world, np.eye(4))))
+    dq_new, dq_old = new.describe(seen_q), old.describe(seen_q)
+    assert dq_new.extra.size == dm.extra.size + 6 * new.sc.num_rings * new.sc.num_sectors
+    np.testing.assert_array_equal(new.grid(dm), old.grid(dm))
+    np.testing.assert_allclose(new.distance(dq_new, dm), old.distance(dq_old, dm), rtol=1e-4)
+    bare = Description(dm.vector, dm.key, dm.extra[:-bev.SIZE * bev.SIZE])
+    assert new.grid(bare) is None
+    np.testing.assert_allclose(new.distance(dq_new, bare), old.distance(dq_old, dm), rtol=1e-4)

@@ -98,3 +98,47 @@ def test_empty_map_is_far(sc, scene):
     full = sc.describe(local_map(scene, np.eye(4)))
     assert not empty.extra.any()
     assert sc.distance(empty, full)[0] == 1.0
+
+
+def test_shifted_origin_matrix_matches_the_translated_points(scene):
+    """Each virtual origin's matrix, drawn from the 0.5 m grid, is (nearly) the exact matrix of
+    the points seen from that origin, ahead (+s) and behind (-s) along x."""
+    sc = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 7.0))
+    plain = get_descriptor("scan-context", max_range=50.0)
+    points = local_map(scene, np.eye(4), radius=70.0).points
+    shifted = sc.shifted_matrices(points)
+    assert shifted.shape == (4, sc.num_rings, sc.num_sectors)
+    for k, dx in enumerate((3.0, -3.0, 7.0, -7.0)):
+        exact = plain.matrix(points - np.array([dx, 0.0, 0.0], np.float32))
+        assert plain.column_distances(exact, shifted[k]).min() < 0.1, dx  # a turn by half a sector: 0.25
+        # a wrong origin (the other side) is far worse
+        other = plain.matrix(points + np.array([dx, 0.0, 0.0], np.float32))
+        assert plain.column_distances(other, shifted[k]).min() > 2 * plain.column_distances(exact, shifted[k]).min()
+
+
+@pytest.mark.parametrize("ahead_m", [6.0, -8.0])
+def test_shifts_find_a_place_passed_further_along_the_heading(scene, ahead_m):
+    """A revisit 6-8 m along the match's heading (turned, as on the way back): with shifts its
+    distance drops to near that of a revisit at the same spot, without them it stays high; a
+    description without shifts keeps the plain (R, S) matrix."""
+    plain = get_descriptor("scan-context", max_range=50.0)
+    sc = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0))
+    m_plain, m_shift = (d.describe(local_map(scene, np.eye(4), radius=70.0)) for d in (plain, sc))
+    assert m_plain.extra.shape == (plain.num_rings, plain.num_sectors)
+    assert m_shift.extra.shape == (7, sc.num_rings, sc.num_sectors)
+    pose = make(rot_z(np.radians(170.0)), [ahead_m, 0.0, 0.0])
+    d_plain, _ = plain.distance(plain.describe(local_map(scene, pose)), m_plain)
+    d_shift, yaw = sc.distance(sc.describe(local_map(scene, pose)), m_shift)
+    assert d_shift < 0.5 * d_plain
+    assert abs(np.angle(np.exp(1j * (yaw - np.radians(170.0))))) <= 2 * sc.sector_width
+    # other places stay far
+    for seed in (1, 2):
+        d_other, _ = sc.distance(sc.describe(local_map(make_scene(seed), pose)), m_shift)
+        assert d_shift < d_other
+
+
+def test_bad_shifts_are_refused():
+    from slam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="shifts_m"):
+        get_descriptor("scan-context", shifts_m=(0.0,))

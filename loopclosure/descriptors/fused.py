@@ -9,7 +9,9 @@ by its own descriptor's loop threshold (so 1.0 is "at both thresholds", and a ma
 poor for the other lands between); Scan Context's share `sc_weight`. Both were chosen on the keyframe
 maps of SLAM runs of a world family no training saw (`python -m slam.bench.fusion`). Yaw: PSE-Match's
 azimuth-profile estimate, Scan Context's column shift when PSE-Match has none. Both stay invariant to
-the sensor's heading.
+the sensor's heading. Scan Context's part compares the query with the match seen from virtual
+origins a few metres along the match's heading too (`sc_shifts_m`, see scan_context.py), so a
+place passed further along the road still matches.
 
 `rescore` gives a ranked candidate its score: the distance plus a bird's-eye-view check
 (loopclosure/bev.py: the two places' grids of points above the ground, correlated at the best
@@ -43,13 +45,14 @@ class PseMatchScanContext:
     """pse_match, scan_context: the parameters of each (the config's loop_closure.pse_match and
     loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1);
     key: the retrieval key, one of KEYS; bev_weight: the weight of the bird's-eye-view check in
-    `rescore` (0: off). See the module docstring."""
+    `rescore` (0: off); sc_shifts_m: Scan Context's virtual origins along the heading (its
+    `shifts_m`; empty: none). See the module docstring."""
 
     name = "pse-match-sc"
     default_max_distance = 1.0  # both parts divided by their own thresholds (the ranking's distance)
 
     def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.9,
-                 key: str = "scan-context", bev_weight: float = 0.5):
+                 key: str = "scan-context", bev_weight: float = 0.5, sc_shifts_m: tuple[float, ...] = (3.0, 6.0, 9.0)):
         from slam.errors import ConfigError
 
         if not 0.0 <= sc_weight <= 1.0:
@@ -59,7 +62,7 @@ class PseMatchScanContext:
         if key not in KEYS:
             raise ConfigError(f"pse-match-sc: key must be one of {', '.join(KEYS)}, got {key!r}")
         self.pse = PSEMatch(**(pse_match or {}))
-        self.sc = ScanContext(**(scan_context or {}))
+        self.sc = ScanContext(**{**(scan_context or {}), "shifts_m": tuple(sc_shifts_m)})
         self.sc_weight = sc_weight
         self.key = key
         self.bev_weight = float(bev_weight)
@@ -90,18 +93,28 @@ class PseMatchScanContext:
         return self._key_of(np.asarray(description.vector))
 
     def _parts(self, d: Description) -> tuple[Description, Description]:
-        """The PSE-Match and Scan Context descriptions inside a fused one."""
+        """The PSE-Match and Scan Context descriptions inside a fused one (Scan Context's matrix, or
+        its stack of matrices when it has shifts, `_sc_size`)."""
         dim, n = self.pse.cfg.dim, 2 * self.pse.cfg.grid
         extra = np.asarray(d.extra, np.float32)
         profiles = extra[:n].reshape(2, -1)
-        matrix = extra[n:n + self.sc.num_rings * self.sc.num_sectors].reshape(self.sc.num_rings, self.sc.num_sectors)
+        shape = (self.sc.num_rings, self.sc.num_sectors)
+        matrices = extra[n:n + self._sc_size(extra)].reshape(-1, *shape)
         return (Description(d.vector[:dim], d.vector[:dim], profiles),
-                Description(d.vector[dim:], d.vector[dim:], matrix))
+                Description(d.vector[dim:], d.vector[dim:], matrices[0] if len(matrices) == 1 else matrices))
+
+    def _sc_size(self, extra: np.ndarray) -> int:
+        """How many values of extra are Scan Context's matrices: what follows PSE-Match's profiles,
+        less the bird's-eye-view grid where there is one. A description saved with another number
+        of shifts (or none) still parses: the grid's size is no multiple of a matrix's."""
+        rest, matrix = extra.size - 2 * self.pse.cfg.grid, self.sc.num_rings * self.sc.num_sectors
+        with_grid = rest - bev.SIZE * bev.SIZE
+        return with_grid if with_grid > 0 and with_grid % matrix == 0 else rest
 
     def grid(self, d: Description) -> np.ndarray | None:
         """The bird's-eye-view grid inside a fused description, or None where it has none."""
-        start = 2 * self.pse.cfg.grid + self.sc.num_rings * self.sc.num_sectors
         extra = np.asarray(d.extra, np.float32)
+        start = 2 * self.pse.cfg.grid + self._sc_size(extra)
         if extra.size != start + bev.SIZE * bev.SIZE:
             return None
         return extra[start:].reshape(bev.SIZE, bev.SIZE)

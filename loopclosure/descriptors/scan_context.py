@@ -9,7 +9,17 @@ frame). A cell holds the maximum of z + lidar_height over its points (0 for empt
 - vector: ring key followed by the magnitudes of the first `num_harmonics` non-constant DFT
   harmonics of every ring, divided by num_sectors. A yaw turn circularly shifts each row, which only
   changes DFT phases, so `vector` rows stay comparable by Euclidean distance whatever the heading.
-- extra: the (num_rings, num_sectors) float32 matrix, for `distance`.
+- extra: the (num_rings, num_sectors) float32 matrix, for `distance`; with `shifts_m`, a stack
+  (1 + 2 * len(shifts_m), num_rings, num_sectors): the matrix, then the same place drawn around
+  virtual origins +-s m along the sensor's x axis (the vehicle's heading) for each s of shifts_m.
+
+Shifts (off by default, so "scan-context" is the published descriptor): a polar image changes
+with the sensor's position, so a place passed a few metres further along the road compares
+poorly (the place benchmark's misses are its 8 m shifts). `distance` compares the query's own
+matrix with each of the match's and keeps the best, the augmentation Scan Context++ (Kim et al.,
+T-RO 2021) made across the road; a revisit runs along the road, the axis a vehicle's sensor
+faces. The virtual matrices are drawn from a 0.5 m max-height grid of the points (fast, and
+within a cell of the exact bins).
 """
 from __future__ import annotations
 
@@ -43,6 +53,7 @@ class ScanContext:
         lidar_height: float = 1.73,
         min_points: int = 100,
         num_harmonics: int = 5,
+        shifts_m: tuple[float, ...] = (),
     ):
         if num_rings < 1 or num_sectors < 2 or max_range <= 0:
             from slam.errors import ConfigError
@@ -54,6 +65,16 @@ class ScanContext:
         self.lidar_height = lidar_height
         self.min_points = min_points
         self.num_harmonics = min(num_harmonics, num_sectors // 2)
+        self.shifts_m = tuple(float(v) for v in shifts_m)
+        if any(not 0 < v < max_range for v in self.shifts_m):
+            from slam.errors import ConfigError
+
+            raise ConfigError(f"scan-context: shifts_m must lie in (0, max_range), got {list(shifts_m)}")
+
+    @property
+    def num_matrices(self) -> int:
+        """Matrices per description: the sensor's own and one per virtual origin."""
+        return 1 + 2 * len(self.shifts_m)
 
     @property
     def sector_width(self) -> float:
@@ -77,30 +98,64 @@ class ScanContext:
         np.maximum.at(out, ring * self.num_sectors + sector, height)
         return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
 
+    def shifted_matrices(self, points: np.ndarray) -> np.ndarray:
+        """(2 * len(shifts_m), num_rings, num_sectors) float32: the max-height image around the
+        virtual origins (+s, 0), (-s, 0) for each s of shifts_m, drawn from the points' 0.5 m
+        max-height grid (cell centres binned like points)."""
+        cell, reach = 0.5, self.max_range + max(self.shifts_m)
+        pts = np.asarray(points, dtype=np.float64)
+        keep = np.isfinite(pts).all(axis=1) & (np.abs(pts[:, :2]) < reach).all(axis=1)
+        out = np.zeros((2 * len(self.shifts_m), self.num_rings * self.num_sectors), dtype=np.float64)
+        if int(keep.sum()) < self.min_points:
+            return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
+        pts = pts[keep]
+        side = int(np.ceil(2 * reach / cell))
+        ij = np.minimum(((pts[:, :2] + reach) / cell).astype(np.int64), side - 1)
+        grid = np.zeros(side * side)
+        np.maximum.at(grid, ij[:, 0] * side + ij[:, 1], np.maximum(pts[:, 2] + self.lidar_height, 0.0))
+        full = np.flatnonzero(grid)
+        i, j = np.divmod(full, side)
+        x, y, height = (i + 0.5) * cell - reach, (j + 0.5) * cell - reach, grid[full]
+        for k, dx in enumerate(v for s in self.shifts_m for v in (s, -s)):
+            rng = np.hypot(x - dx, y)
+            inside = rng < self.max_range
+            ring = np.minimum((rng[inside] / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
+            azimuth = np.mod(np.arctan2(y[inside], x[inside] - dx), 2.0 * np.pi)
+            sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
+            np.maximum.at(out[k], ring * self.num_sectors + sector, height[inside])
+        return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
+
     def describe(self, local_map: LocalMap) -> Description:
         """Description of a local map given in the keyframe's sensor frame (see module docstring)."""
         sc = self.matrix(local_map.points)
         ring_key = sc.mean(axis=1)
         harmonics = np.abs(np.fft.rfft(sc, axis=1))[:, 1 : 1 + self.num_harmonics] / self.num_sectors
         vector = np.concatenate([ring_key, harmonics.ravel()]).astype(np.float32)
-        return Description(vector=vector, key=ring_key.astype(np.float32), extra=sc)
+        extra = sc
+        if self.shifts_m:
+            extra = np.concatenate([sc[None], self.shifted_matrices(local_map.points)])
+        return Description(vector=vector, key=ring_key.astype(np.float32), extra=extra)
 
     def column_distances(self, query: np.ndarray, match: np.ndarray) -> np.ndarray:
         """(num_sectors,) mean column cosine distance between match and the query rolled by k columns.
 
         Entry k compares match[:, j] with query[:, j - k]; only columns non-empty in both count.
-        A pair with no such column gets distance 1.
+        A pair with no such column gets distance 1. match may be a stack (M, R, S): then (M,
+        num_sectors), one row per matrix of the stack.
         """
         S = self.num_sectors
+        stack = np.asarray(match)
+        matches = stack[None] if stack.ndim == 2 else stack
         idx = (np.arange(S)[None, :] - np.arange(S)[:, None]) % S  # idx[k, j] = j - k
         rolled = query[:, idx]  # (R, S shifts, S columns)
-        dots = np.einsum("rkj,rj->kj", rolled, match)
-        norm_q = np.linalg.norm(query, axis=0)[idx]  # (S shifts, S columns)
-        norm_m = np.linalg.norm(match, axis=0)[None, :]
+        dots = np.einsum("rkj,mrj->mkj", rolled, matches)
+        norm_q = np.linalg.norm(query, axis=0)[idx][None]  # (1, S shifts, S columns)
+        norm_m = np.linalg.norm(matches, axis=1)[:, None, :]  # (M, 1, S columns)
         valid = (norm_q > 0) & (norm_m > 0)
         cos = np.where(valid, dots / np.where(valid, norm_q * norm_m, 1.0), 0.0)
-        count = valid.sum(axis=1)
-        return np.where(count > 0, 1.0 - cos.sum(axis=1) / np.maximum(count, 1), 1.0)
+        count = valid.sum(axis=2)
+        d = np.where(count > 0, 1.0 - cos.sum(axis=2) / np.maximum(count, 1), 1.0)
+        return d[0] if stack.ndim == 2 else d
 
     def distance(self, query: Description, match: Description) -> tuple[float, float]:
         """(distance in [0, 2], yaw) with yaw the heading of the query sensor in the match sensor frame.
@@ -109,7 +164,9 @@ class ScanContext:
         column j - k lines up with match column j for k = yaw / sector_width. yaw is in radians,
         wrapped to (-pi, pi], resolution one sector width.
         """
-        d = self.column_distances(np.asarray(query.extra), np.asarray(match.extra))
+        q = np.asarray(query.extra)
+        d = self.column_distances(q if q.ndim == 2 else q[0], np.asarray(match.extra))
+        d = d if d.ndim == 1 else d[int(np.argmin(d.min(axis=1)))]  # the match's best origin
         k = int(np.argmin(d))
         yaw = float(np.angle(np.exp(1j * k * self.sector_width)))
         return float(d[k]), yaw
