@@ -131,6 +131,13 @@ def test_shifts_find_a_place_passed_further_along_the_heading(scene, ahead_m):
     d_shift, yaw = sc.distance(sc.describe(local_map(scene, pose)), m_shift)
     assert d_shift < 0.5 * d_plain
     assert abs(np.angle(np.exp(1j * (yaw - np.radians(170.0))))) <= 2 * sc.sector_width
+    # shift_cost: the best origin (the 6 or 9 m one) pays its metres; a cost that outweighs the gain
+    # leaves the sensor's own origin, the plain distance
+    costly = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0), shift_cost=0.01)
+    d_cost, _ = costly.distance(costly.describe(local_map(scene, pose)), m_shift)
+    assert d_cost - d_shift in (pytest.approx(0.06, abs=1e-6), pytest.approx(0.09, abs=1e-6))
+    prohibitive = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0), shift_cost=1.0)
+    assert prohibitive.distance(prohibitive.describe(local_map(scene, pose)), m_shift)[0] == pytest.approx(d_plain)
     # other places stay far
     for seed in (1, 2):
         d_other, _ = sc.distance(sc.describe(local_map(make_scene(seed), pose)), m_shift)

@@ -45,14 +45,16 @@ class PseMatchScanContext:
     """pse_match, scan_context: the parameters of each (the config's loop_closure.pse_match and
     loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1);
     key: the retrieval key, one of KEYS; bev_weight: the weight of the bird's-eye-view check in
-    `rescore` (0: off); sc_shifts_m: Scan Context's virtual origins along the heading (its
-    `shifts_m`; empty: none). See the module docstring."""
+    `rescore` (0: off); sc_shifts_m, sc_shift_cost: Scan Context's virtual origins along the
+    heading and their cost per metre (its `shifts_m`, `shift_cost`; empty: none). See the module
+    docstring."""
 
     name = "pse-match-sc"
     default_max_distance = 1.0  # both parts divided by their own thresholds (the ranking's distance)
 
     def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.9,
-                 key: str = "scan-context", bev_weight: float = 0.5, sc_shifts_m: tuple[float, ...] = (3.0, 6.0, 9.0)):
+                 key: str = "scan-context", bev_weight: float = 0.5, sc_shifts_m: tuple[float, ...] = (3.0, 6.0, 9.0),
+                 sc_shift_cost: float = 0.02):
         from slam.errors import ConfigError
 
         if not 0.0 <= sc_weight <= 1.0:
@@ -62,7 +64,7 @@ class PseMatchScanContext:
         if key not in KEYS:
             raise ConfigError(f"pse-match-sc: key must be one of {', '.join(KEYS)}, got {key!r}")
         self.pse = PSEMatch(**(pse_match or {}))
-        self.sc = ScanContext(**{**(scan_context or {}), "shifts_m": tuple(sc_shifts_m)})
+        self.sc = ScanContext(**{**(scan_context or {}), "shifts_m": tuple(sc_shifts_m), "shift_cost": sc_shift_cost})
         self.sc_weight = sc_weight
         self.key = key
         self.bev_weight = float(bev_weight)

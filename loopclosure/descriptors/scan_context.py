@@ -18,7 +18,9 @@ with the sensor's position, so a place passed a few metres further along the roa
 poorly (the place benchmark's misses are its 8 m shifts). `distance` compares the query's own
 matrix with each of the match's and keeps the best, the augmentation Scan Context++ (Kim et al.,
 T-RO 2021) made across the road; a revisit runs along the road, the axis a vehicle's sensor
-faces. The virtual matrices are drawn from a 0.5 m max-height grid of the points (fast, and
+faces. `shift_cost` raises each virtual origin's distance by that much per metre of its shift,
+so that where a keyframe near the query exists (a SLAM run's database, a keyframe every few
+metres) its own origin wins over a neighbour seen from a shifted one. The virtual matrices are drawn from a 0.5 m max-height grid of the points (fast, and
 within a cell of the exact bins).
 """
 from __future__ import annotations
@@ -54,6 +56,7 @@ class ScanContext:
         min_points: int = 100,
         num_harmonics: int = 5,
         shifts_m: tuple[float, ...] = (),
+        shift_cost: float = 0.0,
     ):
         if num_rings < 1 or num_sectors < 2 or max_range <= 0:
             from slam.errors import ConfigError
@@ -66,10 +69,16 @@ class ScanContext:
         self.min_points = min_points
         self.num_harmonics = min(num_harmonics, num_sectors // 2)
         self.shifts_m = tuple(float(v) for v in shifts_m)
+        self.shift_cost = float(shift_cost)
         if any(not 0 < v < max_range for v in self.shifts_m):
             from slam.errors import ConfigError
 
             raise ConfigError(f"scan-context: shifts_m must lie in (0, max_range), got {list(shifts_m)}")
+
+    @property
+    def offsets_m(self) -> np.ndarray:
+        """(num_matrices,) x of each matrix's origin along the heading: 0, then +s, -s per shift."""
+        return np.array([0.0, *(v for s in self.shifts_m for v in (s, -s))])
 
     @property
     def num_matrices(self) -> int:
@@ -166,7 +175,10 @@ class ScanContext:
         """
         q = np.asarray(query.extra)
         d = self.column_distances(q if q.ndim == 2 else q[0], np.asarray(match.extra))
-        d = d if d.ndim == 1 else d[int(np.argmin(d.min(axis=1)))]  # the match's best origin
+        if d.ndim == 2:  # the match's best origin, each virtual one at shift_cost per metre
+            offsets = self.offsets_m if len(d) == self.num_matrices else np.zeros(len(d))
+            d = d + self.shift_cost * np.abs(offsets)[:, None]
+            d = d[int(np.argmin(d.min(axis=1)))]
         k = int(np.argmin(d))
         yaw = float(np.angle(np.exp(1j * k * self.sector_width)))
         return float(d[k]), yaw
