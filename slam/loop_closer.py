@@ -20,6 +20,9 @@ from verification.verifier import get_verifier
 logger = logging.getLogger(__name__)
 
 
+NEAREST_ALONG = 8  # keyframes either side of a match searched for the one nearest its shifted origin (~20 m)
+
+
 def descriptor_params(config: LoopClosureConfig) -> dict:
     """The config section of the chosen descriptor as keyword arguments (empty if it has none)."""
     if config.descriptor == "pse-match-sc":  # the two descriptors' own sections
@@ -75,7 +78,8 @@ class LoopCloser:
         with self.timer("descriptor"):
             description = self.descriptor.describe(kf.local_map)
         with self.timer("retrieval"):
-            candidates = self.index.query(kf.id, kf.stamp, description)
+            candidates = self._nearest_along(kf, description, self.index.query(kf.id, kf.stamp, description),
+                                             graph_pose, same_frame)
         scores: dict[int, float] = {}
 
         def score(cand: LoopCandidate) -> float:
@@ -104,6 +108,33 @@ class LoopCloser:
             if rec.result.accepted and not rec.in_map:
                 self.last_loop = rec
         return records
+
+    def _nearest_along(self, kf: Keyframe, description, candidates: list[LoopCandidate], graph_pose,
+                       same_frame) -> list[LoopCandidate]:
+        """candidates, each that the descriptor matched from a virtual origin o m along the match's
+        heading (`offset_m`: pse-match-sc's shifted Scan Context) replaced by the keyframe of the
+        match's drive (within NEAREST_ALONG keyframes of it, eligible, this run's) nearest in the
+        graph to that point, with its own distance and yaw; nearest first, one per keyframe. The
+        query stands o m from the match, so that keyframe sees its place from nearer: the loop
+        goes to it (its ICP overlaps more, and retrieval's top-1 is the nearest keyframe)."""
+        if not getattr(self.descriptor, "shifts_m", ()) or graph_pose is None or not candidates:
+            return candidates
+        offset_m = self.descriptor.offset_m
+        eligible = self.index.eligible(kf.id, kf.stamp)
+        out: dict[int, LoopCandidate] = {}
+        for cand in candidates:
+            offset = offset_m(description, self.index.description(cand.match))
+            if offset != 0.0 and cand.match >= self.first_id and (same_frame is None or same_frame(cand.match)):
+                target = graph_pose(cand.match) @ np.array([offset, 0.0, 0.0, 1.0])
+                near = [i for i in range(max(self.first_id, cand.match - NEAREST_ALONG),
+                                         min(len(eligible), cand.match + NEAREST_ALONG + 1)) if eligible[i]]
+                best = min(near, key=lambda i: float(np.linalg.norm(graph_pose(i)[:3, 3] - target[:3])))
+                if best != cand.match:
+                    dist, yaw = self.descriptor.distance(description, self.index.description(best))
+                    cand = LoopCandidate(query=cand.query, match=int(best), distance=float(dist), yaw=yaw)
+            if cand.match not in out or cand.distance < out[cand.match].distance:
+                out[cand.match] = cand
+        return sorted(out.values(), key=lambda c: c.distance)
 
     def _score(self, description, cand: LoopCandidate) -> float:
         """The candidate's score as the run reports it (retrieval.csv, loops.csv): its distance

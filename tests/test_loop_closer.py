@@ -170,3 +170,60 @@ def test_the_score_is_the_rescored_distance_and_verification_goes_by_the_distanc
     assert [r.match for r in records] == [10, 11] and verifier.calls == 2
     assert [r.distance for r in records] == [pytest.approx(1.2), pytest.approx(0.7)]
     assert rescored == [10, 11]  # once each; 12 (distance over max_distance) never
+
+
+class _ShiftedDescriptor:
+    """Stands in for pse-match-sc: keyframe k's 'description' is k; the query looks best from
+    `offsets[k]` m along k's heading, and its distance to keyframe k is `dists[k]`."""
+
+    shifts_m = (3.0, 6.0)
+
+    def __init__(self, offsets: dict, dists: dict):
+        self.offsets, self.dists = offsets, dists
+
+    def offset_m(self, query, match) -> float:
+        return self.offsets.get(match, 0.0)
+
+    def distance(self, query, match):
+        return self.dists[match], 0.1
+
+
+class _Index:
+    def __init__(self, eligible: np.ndarray):
+        self.mask = eligible
+
+    def eligible(self, keyframe_id, stamp):
+        return self.mask
+
+    def description(self, keyframe_id):
+        return keyframe_id
+
+
+def test_a_candidate_matched_from_a_shifted_origin_becomes_the_keyframe_nearest_that_origin():
+    """A drive along x, a keyframe every 2 m, each facing +x. Keyframe 10 matched from 6 m ahead
+    of it stands for keyframe 13 (6 m on), which takes its place with its own distance; one
+    matched from its own origin stays; the nearest keyframe that is not eligible is skipped
+    for the next; two candidates that end at the same keyframe leave one, the nearer."""
+    from loopclosure.types import LoopCandidate
+
+    lc = LoopCloser(LoopClosureConfig(descriptor="scan-context"), VerificationConfig(), StageTimer())
+    poses = [make(np.eye(3), [2.0 * k, 0.0, 0.0]) for k in range(40)]
+    lc.keyframes = [Keyframe(k, 3 * k, 0.3 * k, poses[k], travelled=2.0 * k) for k in range(40)]
+    query = lc.keyframes[39]
+    dists = {k: 0.5 + 0.01 * k for k in range(40)}
+    lc.descriptor = _ShiftedDescriptor({10: 6.0, 20: -4.0, 30: 6.0}, dists)
+    mask = np.ones(40, bool)
+    mask[18] = False  # 20 - 4 m: keyframe 18, not eligible; 17 and 19 are 2 m from the point
+    lc.index = _Index(mask)
+    cands = [LoopCandidate(39, m, d, 0.0) for m, d in ((10, 0.2), (5, 0.3), (20, 0.35), (13, 0.9), (30, 0.4))]
+    out = lc._nearest_along(query, 39, cands, lambda k: poses[k], None)
+    got = {c.match: c.distance for c in out}
+    assert got[13] == pytest.approx(dists[13])  # 10 -> 13, its own distance (the 0.9 duplicate dropped)
+    assert got[5] == 0.3  # matched from its own origin: kept as it is
+    assert set(got) & {17, 19} and 20 not in got and 18 not in got
+    assert 33 in got and 30 not in got
+    assert [c.distance for c in out] == sorted(c.distance for c in out)
+    assert len(out) == len(got)
+    # a descriptor without shifts leaves the candidates alone
+    lc.descriptor = object()
+    assert lc._nearest_along(query, 39, cands, lambda k: poses[k], None) == cands

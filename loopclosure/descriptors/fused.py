@@ -129,6 +129,15 @@ class PseMatchScanContext:
         return (d_pse / self.pse.default_max_distance, d_sc / self.sc.default_max_distance,
                 yaw_pse if yaw_pse is not None else yaw_sc)
 
+    @property
+    def shifts_m(self) -> tuple[float, ...]:
+        """Scan Context's virtual origins along the heading (`sc_shifts_m`)."""
+        return self.sc.shifts_m
+
+    def offset_m(self, query: Description, match: Description) -> float:
+        """Scan Context's `offset_m`: where along the match's heading the query looks best from."""
+        return self.sc.offset_m(self._parts(query)[1], self._parts(match)[1])
+
     def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
         d_pse, d_sc, yaw = self.part_distances(query, match)
         w = self.sc_weight

@@ -166,6 +166,24 @@ class ScanContext:
         d = np.where(count > 0, 1.0 - cos.sum(axis=2) / np.maximum(count, 1), 1.0)
         return d[0] if stack.ndim == 2 else d
 
+    def _origin_distances(self, query: Description, match: Description) -> tuple[np.ndarray, float]:
+        """((num_sectors,) column distances of the query's own matrix against the match's best
+        origin, each virtual one at shift_cost per metre; that origin's x along the match's heading,
+        m, 0 for its own)."""
+        q = np.asarray(query.extra)
+        d = self.column_distances(q if q.ndim == 2 else q[0], np.asarray(match.extra))
+        if d.ndim == 1:
+            return d, 0.0
+        offsets = self.offsets_m if len(d) == self.num_matrices else np.zeros(len(d))
+        d = d + self.shift_cost * np.abs(offsets)[:, None]
+        best = int(np.argmin(d.min(axis=1)))
+        return d[best], float(offsets[best])
+
+    def offset_m(self, query: Description, match: Description) -> float:
+        """Where along the match's heading (x of its sensor frame, m) the query looks best from:
+        the virtual origin `distance` took, 0 for the match's own."""
+        return self._origin_distances(query, match)[1]
+
     def distance(self, query: Description, match: Description) -> tuple[float, float]:
         """(distance in [0, 2], yaw) with yaw the heading of the query sensor in the match sensor frame.
 
@@ -173,12 +191,7 @@ class ScanContext:
         column j - k lines up with match column j for k = yaw / sector_width. yaw is in radians,
         wrapped to (-pi, pi], resolution one sector width.
         """
-        q = np.asarray(query.extra)
-        d = self.column_distances(q if q.ndim == 2 else q[0], np.asarray(match.extra))
-        if d.ndim == 2:  # the match's best origin, each virtual one at shift_cost per metre
-            offsets = self.offsets_m if len(d) == self.num_matrices else np.zeros(len(d))
-            d = d + self.shift_cost * np.abs(offsets)[:, None]
-            d = d[int(np.argmin(d.min(axis=1)))]
+        d, _ = self._origin_distances(query, match)
         k = int(np.argmin(d))
         yaw = float(np.angle(np.exp(1j * k * self.sector_width)))
         return float(d[k]), yaw
