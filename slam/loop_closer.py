@@ -114,7 +114,8 @@ class LoopCloser:
         """candidates, each that the descriptor matched from a virtual origin o m along the match's
         heading (`offset_m`: pse-match-sc's shifted Scan Context) replaced by the keyframe of the
         match's drive (within NEAREST_ALONG keyframes of it, eligible, this run's) nearest in the
-        graph to that point, with its own distance and yaw; nearest first, one per keyframe. The
+        graph to that point, with its distance from its own origin and its yaw; nearest first, one
+        per keyframe. The
         query stands o m from the match, so that keyframe sees its place from nearer: the loop
         goes to it (its ICP overlaps more, and retrieval's top-1 is the nearest keyframe)."""
         if not getattr(self.descriptor, "shifts_m", ()) or graph_pose is None or not candidates:
@@ -130,7 +131,7 @@ class LoopCloser:
                                          min(len(eligible), cand.match + NEAREST_ALONG + 1)) if eligible[i]]
                 best = min(near, key=lambda i: float(np.linalg.norm(graph_pose(i)[:3, 3] - target[:3])))
                 if best != cand.match:
-                    dist, yaw = self.descriptor.distance(description, self.index.description(best))
+                    dist, yaw = self.descriptor.distance(description, self.index.description(best), own=True)
                     cand = LoopCandidate(query=cand.query, match=int(best), distance=float(dist), yaw=yaw)
             if cand.match not in out or cand.distance < out[cand.match].distance:
                 out[cand.match] = cand

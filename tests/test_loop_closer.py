@@ -184,7 +184,8 @@ class _ShiftedDescriptor:
     def offset_m(self, query, match) -> float:
         return self.offsets.get(match, 0.0)
 
-    def distance(self, query, match):
+    def distance(self, query, match, own=False):
+        assert own  # a replacement is compared from its own origin
         return self.dists[match], 0.1
 
 

@@ -136,6 +136,7 @@ def test_shifts_find_a_place_passed_further_along_the_heading(scene, ahead_m):
     costly = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0), shift_cost=0.01)
     d_cost, _ = costly.distance(costly.describe(local_map(scene, pose)), m_shift)
     assert d_cost - d_shift in (pytest.approx(0.06, abs=1e-6), pytest.approx(0.09, abs=1e-6))
+    assert sc.distance(sc.describe(local_map(scene, pose)), m_shift, own=True)[0] == pytest.approx(d_plain)
     prohibitive = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0), shift_cost=1.0)
     assert prohibitive.distance(prohibitive.describe(local_map(scene, pose)), m_shift)[0] == pytest.approx(d_plain)
     # other places stay far

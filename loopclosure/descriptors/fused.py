@@ -121,11 +121,13 @@ class PseMatchScanContext:
             return None
         return extra[start:].reshape(bev.SIZE, bev.SIZE)
 
-    def part_distances(self, query: Description, match: Description) -> tuple[float, float, float | None]:
-        """(PSE-Match's distance, Scan Context's, each divided by its descriptor's threshold; the yaw)."""
+    def part_distances(self, query: Description, match: Description,
+                       own: bool = False) -> tuple[float, float, float | None]:
+        """(PSE-Match's distance, Scan Context's, each divided by its descriptor's threshold; the
+        yaw); own: Scan Context against the match's own origin only, not its shifted ones."""
         (qp, qs), (mp, ms) = self._parts(query), self._parts(match)
         d_pse, yaw_pse = self.pse.distance(qp, mp)
-        d_sc, yaw_sc = self.sc.distance(qs, ms)
+        d_sc, yaw_sc = self.sc.distance(qs, ms, own)
         return (d_pse / self.pse.default_max_distance, d_sc / self.sc.default_max_distance,
                 yaw_pse if yaw_pse is not None else yaw_sc)
 
@@ -138,8 +140,9 @@ class PseMatchScanContext:
         """Scan Context's `offset_m`: where along the match's heading the query looks best from."""
         return self.sc.offset_m(self._parts(query)[1], self._parts(match)[1])
 
-    def distance(self, query: Description, match: Description) -> tuple[float, float | None]:
-        d_pse, d_sc, yaw = self.part_distances(query, match)
+    def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float | None]:
+        """The re-ranking distance and the yaw (`part_distances`, own as there)."""
+        d_pse, d_sc, yaw = self.part_distances(query, match, own)
         w = self.sc_weight
         return float((1 - w) * d_pse + w * d_sc), yaw
 

@@ -166,12 +166,12 @@ class ScanContext:
         d = np.where(count > 0, 1.0 - cos.sum(axis=2) / np.maximum(count, 1), 1.0)
         return d[0] if stack.ndim == 2 else d
 
-    def _origin_distances(self, query: Description, match: Description) -> tuple[np.ndarray, float]:
+    def _origin_distances(self, query: Description, match: Description, own: bool = False) -> tuple[np.ndarray, float]:
         """((num_sectors,) column distances of the query's own matrix against the match's best
-        origin, each virtual one at shift_cost per metre; that origin's x along the match's heading,
-        m, 0 for its own)."""
-        q = np.asarray(query.extra)
-        d = self.column_distances(q if q.ndim == 2 else q[0], np.asarray(match.extra))
+        origin, each virtual one at shift_cost per metre (own: the match's own origin only); that
+        origin's x along the match's heading, m, 0 for its own)."""
+        q, m = np.asarray(query.extra), np.asarray(match.extra)
+        d = self.column_distances(q if q.ndim == 2 else q[0], m if m.ndim == 2 or not own else m[0])
         if d.ndim == 1:
             return d, 0.0
         offsets = self.offsets_m if len(d) == self.num_matrices else np.zeros(len(d))
@@ -184,14 +184,15 @@ class ScanContext:
         the virtual origin `distance` took, 0 for the match's own."""
         return self._origin_distances(query, match)[1]
 
-    def distance(self, query: Description, match: Description) -> tuple[float, float]:
+    def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float]:
         """(distance in [0, 2], yaw) with yaw the heading of the query sensor in the match sensor frame.
 
         A point at azimuth a in the match frame appears at a - yaw in the query frame, so query
         column j - k lines up with match column j for k = yaw / sector_width. yaw is in radians,
-        wrapped to (-pi, pi], resolution one sector width.
+        wrapped to (-pi, pi], resolution one sector width. own: against the match's own origin
+        only, not its shifted ones (see `shifts_m`).
         """
-        d, _ = self._origin_distances(query, match)
+        d, _ = self._origin_distances(query, match, own)
         k = int(np.argmin(d))
         yaw = float(np.angle(np.exp(1j * k * self.sector_width)))
         return float(d[k]), yaw
