@@ -111,30 +111,39 @@ class LoopCloser:
 
     def _nearest_along(self, kf: Keyframe, description, candidates: list[LoopCandidate], graph_pose,
                        same_frame) -> list[LoopCandidate]:
-        """candidates, each that the descriptor matched from a virtual origin o m along the match's
-        heading (`offset_m`: pse-match-sc's shifted Scan Context) replaced by the keyframe of the
-        match's drive (within NEAREST_ALONG keyframes of it, eligible, this run's) nearest in the
-        graph to that point, with its distance from its own origin and its yaw; nearest first, one
-        per keyframe. The
-        query stands o m from the match, so that keyframe sees its place from nearer: the loop
-        goes to it (its ICP overlaps more, and retrieval's top-1 is the nearest keyframe)."""
+        """candidates ranked by their distance from their own origins, with the keyframes their
+        shifted origins point at: a candidate the descriptor matched from a virtual origin o m
+        along its heading (`offset_m`: pse-match-sc's shifted Scan Context) keeps its distance
+        from its own origin, and the keyframe of its drive (within NEAREST_ALONG keyframes of it,
+        eligible, this run's) nearest in the graph to that point joins with its own; nearest
+        first, one per keyframe. A SLAM database holds a keyframe every few metres, so the one
+        nearest the query should win on its own view, not a neighbour seen from a shifted one
+        (the loop then overlaps more, and retrieval's top-1 is the nearest keyframe); the shifts
+        still bring in a keyframe the query's search did not reach."""
         if not getattr(self.descriptor, "shifts_m", ()) or graph_pose is None or not candidates:
             return candidates
-        offset_m = self.descriptor.offset_m
         eligible = self.index.eligible(kf.id, kf.stamp)
         out: dict[int, LoopCandidate] = {}
+
+        def own(match: int) -> LoopCandidate:
+            dist, yaw = self.descriptor.distance(description, self.index.description(match), own=True)
+            return LoopCandidate(query=kf.id, match=int(match), distance=float(dist), yaw=yaw)
+
         for cand in candidates:
-            offset = offset_m(description, self.index.description(cand.match))
-            if offset != 0.0 and cand.match >= self.first_id and (same_frame is None or same_frame(cand.match)):
-                target = graph_pose(cand.match) @ np.array([offset, 0.0, 0.0, 1.0])
-                near = [i for i in range(max(self.first_id, cand.match - NEAREST_ALONG),
-                                         min(len(eligible), cand.match + NEAREST_ALONG + 1)) if eligible[i]]
-                best = min(near, key=lambda i: float(np.linalg.norm(graph_pose(i)[:3, 3] - target[:3])))
-                if best != cand.match:
-                    dist, yaw = self.descriptor.distance(description, self.index.description(best), own=True)
-                    cand = LoopCandidate(query=cand.query, match=int(best), distance=float(dist), yaw=yaw)
-            if cand.match not in out or cand.distance < out[cand.match].distance:
-                out[cand.match] = cand
+            offset = self.descriptor.offset_m(description, self.index.description(cand.match))
+            found = [cand]
+            if offset != 0.0:
+                found = [own(cand.match)]
+                if cand.match >= self.first_id and (same_frame is None or same_frame(cand.match)):
+                    target = graph_pose(cand.match) @ np.array([offset, 0.0, 0.0, 1.0])
+                    near = [i for i in range(max(self.first_id, cand.match - NEAREST_ALONG),
+                                             min(len(eligible), cand.match + NEAREST_ALONG + 1)) if eligible[i]]
+                    best = min(near, key=lambda i: float(np.linalg.norm(graph_pose(i)[:3, 3] - target[:3])))
+                    if best != cand.match and best not in out:
+                        found.append(own(best))
+            for c in found:
+                if c.match not in out or c.distance < out[c.match].distance:
+                    out[c.match] = c
         return sorted(out.values(), key=lambda c: c.distance)
 
     def _score(self, description, cand: LoopCandidate) -> float:

@@ -200,11 +200,12 @@ class _Index:
         return keyframe_id
 
 
-def test_a_candidate_matched_from_a_shifted_origin_becomes_the_keyframe_nearest_that_origin():
+def test_a_candidate_matched_from_a_shifted_origin_brings_in_the_keyframe_nearest_that_origin():
     """A drive along x, a keyframe every 2 m, each facing +x. Keyframe 10 matched from 6 m ahead
-    of it stands for keyframe 13 (6 m on), which takes its place with its own distance; one
-    matched from its own origin stays; the nearest keyframe that is not eligible is skipped
-    for the next; two candidates that end at the same keyframe leave one, the nearer."""
+    of it brings in keyframe 13 (6 m on) with its own distance, and keeps its own-origin
+    distance; one matched from its own origin stays as it is; the nearest keyframe that is not
+    eligible is passed over for the next; two candidates that end at the same keyframe leave one,
+    the nearer; the list is sorted by distance."""
     from loopclosure.types import LoopCandidate
 
     lc = LoopCloser(LoopClosureConfig(descriptor="scan-context"), VerificationConfig(), StageTimer())
@@ -219,10 +220,11 @@ def test_a_candidate_matched_from_a_shifted_origin_becomes_the_keyframe_nearest_
     cands = [LoopCandidate(39, m, d, 0.0) for m, d in ((10, 0.2), (5, 0.3), (20, 0.35), (13, 0.9), (30, 0.4))]
     out = lc._nearest_along(query, 39, cands, lambda k: poses[k], None)
     got = {c.match: c.distance for c in out}
-    assert got[13] == pytest.approx(dists[13])  # 10 -> 13, its own distance (the 0.9 duplicate dropped)
+    assert got[13] == pytest.approx(dists[13])  # brought in by 10, its own distance (the 0.9 duplicate dropped)
+    assert got[10] == pytest.approx(dists[10]) and got[20] == pytest.approx(dists[20])  # own origins now
     assert got[5] == 0.3  # matched from its own origin: kept as it is
-    assert set(got) & {17, 19} and 20 not in got and 18 not in got
-    assert 33 in got and 30 not in got
+    assert set(got) & {17, 19} and 18 not in got
+    assert got[33] == pytest.approx(dists[33]) and got[30] == pytest.approx(dists[30])
     assert [c.distance for c in out] == sorted(c.distance for c in out)
     assert len(out) == len(got)
     # a descriptor without shifts leaves the candidates alone
