@@ -19,9 +19,10 @@ poorly (the place benchmark's misses are its 8 m shifts). `distance` compares th
 matrix with each of the match's and keeps the best, the augmentation Scan Context++ (Kim et al.,
 T-RO 2021) made across the road; a revisit runs along the road, the axis a vehicle's sensor
 faces. `shift_cost` raises each virtual origin's distance by that much per metre of its shift,
-so that where a keyframe near the query exists (a SLAM run's database, a keyframe every few
-metres) its own origin wins over a neighbour seen from a shifted one. The virtual matrices are drawn from a 0.5 m max-height grid of the points (fast, and
-within a cell of the exact bins).
+so that a match seen from its own origin wins over a neighbour seen from a shifted one unless the
+shift buys clearly more (`distance(own=True)` leaves the shifts out; the SLAM loop closer ranks
+its dense keyframes that way, slam/loop_closer.py). The virtual matrices are drawn from a 0.5 m
+max-height grid of the points (fast, and within a cell of the exact bins).
 """
 from __future__ import annotations
 
