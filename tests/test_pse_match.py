@@ -209,7 +209,7 @@ def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_d
     sc_weight (so it lies between them); a turned map stays near itself."""
     a, a2, b = place_maps
     fused, pse = get_descriptor("pse-match-sc"), get_descriptor("pse-match")
-    sc = get_descriptor("scan-context", shifts_m=fused.sc.shifts_m)  # its part: Scan Context with shifts
+    sc = get_descriptor("scan-context", shifts_m=fused.sc.shifts_m, shift_cost=fused.sc.shift_cost)  # its part
     da, db = fused.describe(a), fused.describe(b)
     np.testing.assert_allclose(da.key, sc.describe(a).key, rtol=1e-6)
     joint = get_descriptor("pse-match-sc", key="joint")
