@@ -101,12 +101,17 @@ class ScanContext:
             logger.debug("scan-context: %d points in range < %d, empty description", keep.sum(), self.min_points)
             return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
         pts, rng = pts[keep], rng[keep]
-        ring = np.minimum((rng / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
-        azimuth = np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2.0 * np.pi)
-        sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
         height = np.maximum(pts[:, 2] + self.lidar_height, 0.0)  # below-ground returns read as empty
-        np.maximum.at(out, ring * self.num_sectors + sector, height)
+        self._bin_max(out, rng, pts[:, 0], pts[:, 1], height)
         return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
+
+    def _bin_max(self, out: np.ndarray, rng: np.ndarray, x: np.ndarray, y: np.ndarray, height: np.ndarray) -> None:
+        """Raise out (num_rings * num_sectors,) to the heights (K,) of points at x, y (K,) from
+        the origin, rng (K,) their horizontal range, each under max_range, in their ring and sector."""
+        ring = np.minimum((rng / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
+        azimuth = np.mod(np.arctan2(y, x), 2.0 * np.pi)
+        sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
+        np.maximum.at(out, ring * self.num_sectors + sector, height)
 
     def shifted_matrices(self, points: np.ndarray) -> np.ndarray:
         """(2 * len(shifts_m), num_rings, num_sectors) float32: the max-height image around the
@@ -126,13 +131,10 @@ class ScanContext:
         full = np.flatnonzero(grid)
         i, j = np.divmod(full, side)
         x, y, height = (i + 0.5) * cell - reach, (j + 0.5) * cell - reach, grid[full]
-        for k, dx in enumerate(v for s in self.shifts_m for v in (s, -s)):
+        for k, dx in enumerate(self.offsets_m[1:]):
             rng = np.hypot(x - dx, y)
             inside = rng < self.max_range
-            ring = np.minimum((rng[inside] / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
-            azimuth = np.mod(np.arctan2(y[inside], x[inside] - dx), 2.0 * np.pi)
-            sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
-            np.maximum.at(out[k], ring * self.num_sectors + sector, height[inside])
+            self._bin_max(out[k], rng[inside], x[inside] - dx, y[inside], height[inside])
         return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
 
     def describe(self, local_map: LocalMap) -> Description:
