@@ -71,6 +71,7 @@ class ScanContext:
         self.num_harmonics = min(num_harmonics, num_sectors // 2)
         self.shifts_m = tuple(float(v) for v in shifts_m)
         self.shift_cost = float(shift_cost)
+        self._tables: np.ndarray | None = None  # see _shift_tables
         if any(not 0 < v < max_range for v in self.shifts_m):
             from slam.errors import ConfigError
 
@@ -113,28 +114,49 @@ class ScanContext:
         sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
         np.maximum.at(out, ring * self.num_sectors + sector, height)
 
+    _GRID_CELL_M = 0.5  # the max-height grid the virtual origins' matrices are drawn from
+
+    def _shift_tables(self) -> np.ndarray:
+        """(2 * len(shifts_m), side * side) int32: the ring * num_sectors + sector of each cell centre
+        of the max-height grid seen from each virtual origin (`offsets_m[1:]`), -1 out of range.
+        The grid is fixed by the parameters, so this is computed once (a few MB)."""
+        if self._tables is None:
+            cell, reach = self._GRID_CELL_M, self.max_range + max(self.shifts_m)
+            side = int(np.ceil(2 * reach / cell))
+            i, j = np.divmod(np.arange(side * side), side)
+            x, y = (i + 0.5) * cell - reach, (j + 0.5) * cell - reach
+            tables = np.full((2 * len(self.shifts_m), side * side), -1, dtype=np.int32)
+            for k, dx in enumerate(self.offsets_m[1:]):
+                rng = np.hypot(x - dx, y)
+                inside = np.flatnonzero(rng < self.max_range)
+                ring = np.minimum((rng[inside] / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
+                azimuth = np.mod(np.arctan2(y[inside], x[inside] - dx), 2.0 * np.pi)
+                sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
+                tables[k, inside] = ring * self.num_sectors + sector
+            self._tables = tables
+        return self._tables
+
     def shifted_matrices(self, points: np.ndarray) -> np.ndarray:
         """(2 * len(shifts_m), num_rings, num_sectors) float32: the max-height image around the
         virtual origins (+s, 0), (-s, 0) for each s of shifts_m, drawn from the points' 0.5 m
-        max-height grid (cell centres binned like points)."""
-        cell, reach = 0.5, self.max_range + max(self.shifts_m)
+        max-height grid (cell centres binned like points, through `_shift_tables`)."""
+        cell, reach = self._GRID_CELL_M, self.max_range + max(self.shifts_m)
         pts = np.asarray(points, dtype=np.float64)
-        keep = np.isfinite(pts).all(axis=1) & (np.abs(pts[:, :2]) < reach).all(axis=1)
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        keep = np.isfinite(z) & (np.abs(x) < reach) & (np.abs(y) < reach)  # NaN compares False
         out = np.zeros((2 * len(self.shifts_m), self.num_rings * self.num_sectors), dtype=np.float64)
-        if int(keep.sum()) < self.min_points:
+        if int(np.count_nonzero(keep)) < self.min_points:
             return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
-        pts = pts[keep]
         side = int(np.ceil(2 * reach / cell))
-        ij = np.minimum(((pts[:, :2] + reach) / cell).astype(np.int64), side - 1)
+        i = np.minimum(((x[keep] + reach) / cell).astype(np.int64), side - 1)
+        j = np.minimum(((y[keep] + reach) / cell).astype(np.int64), side - 1)
         grid = np.zeros(side * side)
-        np.maximum.at(grid, ij[:, 0] * side + ij[:, 1], np.maximum(pts[:, 2] + self.lidar_height, 0.0))
+        np.maximum.at(grid, i * side + j, np.maximum(z[keep] + self.lidar_height, 0.0))
         full = np.flatnonzero(grid)
-        i, j = np.divmod(full, side)
-        x, y, height = (i + 0.5) * cell - reach, (j + 0.5) * cell - reach, grid[full]
-        for k, dx in enumerate(self.offsets_m[1:]):
-            rng = np.hypot(x - dx, y)
-            inside = rng < self.max_range
-            self._bin_max(out[k], rng[inside], x[inside] - dx, y[inside], height[inside])
+        height = grid[full]
+        for k, table in enumerate(self._shift_tables()[:, full]):
+            inside = table >= 0
+            np.maximum.at(out[k], table[inside], height[inside])
         return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
 
     def describe(self, local_map: LocalMap) -> Description:
