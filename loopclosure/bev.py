@@ -30,10 +30,12 @@ def bev_grid(points: np.ndarray) -> np.ndarray:
     grid = np.zeros((SIZE, SIZE), np.float32)
     if not len(p):
         return grid
-    p = p[p[:, 2] > np.percentile(p[:, 2], 5) + ABOVE_GROUND_M]
-    cells = np.floor((p[:, :2] + HALF_M) / CELL_M).astype(np.int64)
-    cells = cells[((cells >= 0) & (cells < SIZE)).all(axis=1)]
-    counts = np.bincount(cells[:, 0] * SIZE + cells[:, 1], minlength=SIZE * SIZE)
+    x, y, z = np.array(p.T, order="C")  # 1-D columns: masks over (N,3) rows are slow
+    above = np.flatnonzero(z > np.percentile(z, 5) + ABOVE_GROUND_M)
+    i = np.floor((x[above] + HALF_M) / CELL_M).astype(np.int64)
+    j = np.floor((y[above] + HALF_M) / CELL_M).astype(np.int64)
+    inside = (i >= 0) & (i < SIZE) & (j >= 0) & (j < SIZE)
+    counts = np.bincount(i[inside] * SIZE + j[inside], minlength=SIZE * SIZE)
     return np.log1p(counts.astype(np.float32)).reshape(SIZE, SIZE)
 
 

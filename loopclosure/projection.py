@@ -29,7 +29,7 @@ def grid_indices(points: np.ndarray, n: int, zoom: float = 1.0) -> tuple[np.ndar
     safe = np.maximum(r, 1e-9)
     theta = np.arccos(np.clip(points[:, 2] / safe, -1.0, 1.0))
     theta = np.clip(np.pi / 2 + zoom * (theta - np.pi / 2), 0.0, np.pi)
-    phi = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2 * np.pi)
+    phi = np.mod(np.arctan2(np.ascontiguousarray(points[:, 1]), np.ascontiguousarray(points[:, 0])), 2 * np.pi)
     rows = np.rint(theta / np.pi * (n - 1)).astype(np.int64)
     cols = np.rint(phi / (2 * np.pi) * n).astype(np.int64) % n
     return rows, cols, r
@@ -41,35 +41,37 @@ def _closest_per_cell(points: np.ndarray, group: np.ndarray, groups: int, n: int
     point, for points (N,3) in groups (N,) 0..groups-1 (others ignored); one pass for all groups."""
     rows, cols, r = grid_indices(points, n, zoom)
     keep = (r < max_range) & (r > 0) & (group >= 0) & (group < groups)
-    cell = group[keep].astype(np.int64) * (n * n) + rows[keep] * n + cols[keep]
-    r, pts = r[keep], points[keep]
+    kept = np.flatnonzero(keep)  # (indexing 1-D arrays: a boolean mask over (N,3) rows is slow)
+    cell = group[kept].astype(np.int64) * (n * n) + rows[kept] * n + cols[kept]
+    r = r[kept]
     best = np.full(groups * n * n, np.inf)
     xyz = np.full((groups * n * n, 3), np.nan)
     if len(cell):
         np.minimum.at(best, cell, r)
         first = np.flatnonzero(r == best[cell])  # ties: any of them (the same range)
-        xyz[cell[first]] = pts[first]
+        xyz[cell[first]] = points[kept[first]]
     return best.reshape(groups, n * n), xyz.reshape(groups, n * n, 3)
 
 
-def _incidence(xyz: np.ndarray, n: int) -> np.ndarray:
-    """(n,n) sin(ray, normal) from the closest points (n,n,3) (NaN where empty); 0 where undefined."""
+def _incidence(xyz: np.ndarray) -> np.ndarray:
+    """(..., n, n) sin(ray, normal) from the closest points (..., n, n, 3) (NaN where empty), each
+    leading index a grid of its own; 0 where undefined."""
     occupied = np.isfinite(xyz[..., 0])
 
-    def diff(axis: int) -> np.ndarray:
+    def diff(axis: int) -> np.ndarray:  # axis -3: rows (colatitude), -2: columns (azimuth)
         fwd = np.roll(xyz, -1, axis=axis)
         bwd = np.roll(xyz, 1, axis=axis)
-        if axis == 0:  # no wrap over the poles
-            fwd[-1], bwd[0] = np.nan, np.nan
+        if axis == -3:  # no wrap over the poles
+            fwd[..., -1, :, :], bwd[..., 0, :, :] = np.nan, np.nan
         d = fwd - bwd
         d = np.where(np.isfinite(d), d, fwd - xyz)
         return np.where(np.isfinite(d), d, xyz - bwd)
 
-    normal = np.cross(diff(1), diff(0))
+    normal = np.cross(diff(-2), diff(-3))
     norm = np.linalg.norm(normal, axis=-1)
     rng = np.linalg.norm(xyz, axis=-1)
     good = occupied & np.isfinite(norm) & (norm > 1e-12) & (rng > 0)
-    out = np.zeros((n, n))
+    out = np.zeros(occupied.shape)
     if good.any():
         cos = np.abs(np.einsum("ij,ij->i", normal[good], xyz[good])) / (norm[good] * rng[good])
         out[good] = np.sqrt(np.clip(1.0 - cos**2, 0.0, 1.0))
@@ -90,5 +92,5 @@ def spherical_projection(points: np.ndarray, attributes: np.ndarray, n: int = 60
     for k in range(len(classes)):
         occupied = np.isfinite(best[k])
         out[k, PROXIMITY].flat[occupied] = 1.0 - best[k][occupied] / max_range
-        out[k, INCIDENCE] = _incidence(xyz[k].reshape(n, n, 3), n)
+    out[:, INCIDENCE] = _incidence(xyz.reshape(len(classes), n, n, 3))  # every class at once
     return out

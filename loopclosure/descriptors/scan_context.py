@@ -94,16 +94,15 @@ class ScanContext:
 
     def matrix(self, points: np.ndarray) -> np.ndarray:
         """(num_rings, num_sectors) float32 max-height image of (N,3) points in the sensor frame."""
-        pts = np.asarray(points, dtype=np.float64)
-        rng = np.hypot(pts[:, 0], pts[:, 1])
-        keep = (rng < self.max_range) & np.isfinite(rng) & np.isfinite(pts[:, 2])
+        x, y, z = _columns(points)
+        rng = np.hypot(x, y)
+        keep = (rng < self.max_range) & np.isfinite(rng) & np.isfinite(z)
         out = np.zeros(self.num_rings * self.num_sectors, dtype=np.float64)
         if int(keep.sum()) < self.min_points:
             logger.debug("scan-context: %d points in range < %d, empty description", keep.sum(), self.min_points)
             return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
-        pts, rng = pts[keep], rng[keep]
-        height = np.maximum(pts[:, 2] + self.lidar_height, 0.0)  # below-ground returns read as empty
-        self._bin_max(out, rng, pts[:, 0], pts[:, 1], height)
+        height = np.maximum(z[keep] + self.lidar_height, 0.0)  # below-ground returns read as empty
+        self._bin_max(out, rng[keep], x[keep], y[keep], height)
         return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
 
     def _bin_max(self, out: np.ndarray, rng: np.ndarray, x: np.ndarray, y: np.ndarray, height: np.ndarray) -> None:
@@ -141,8 +140,7 @@ class ScanContext:
         virtual origins (+s, 0), (-s, 0) for each s of shifts_m, drawn from the points' 0.5 m
         max-height grid (cell centres binned like points, through `_shift_tables`)."""
         cell, reach = self._GRID_CELL_M, self.max_range + max(self.shifts_m)
-        pts = np.asarray(points, dtype=np.float64)
-        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        x, y, z = _columns(points)
         keep = np.isfinite(z) & (np.abs(x) < reach) & (np.abs(y) < reach)  # NaN compares False
         out = np.zeros((2 * len(self.shifts_m), self.num_rings * self.num_sectors), dtype=np.float64)
         if int(np.count_nonzero(keep)) < self.min_points:
@@ -221,3 +219,9 @@ class ScanContext:
         k = int(np.argmin(d))
         yaw = float(np.angle(np.exp(1j * k * self.sector_width)))
         return float(d[k]), yaw
+
+
+def _columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z (N,) float64 of (N,3) points, each contiguous (ufuncs on strided columns are slower)."""
+    x, y, z = np.array(np.asarray(points, dtype=np.float64).T, order="C")
+    return x, y, z

@@ -115,7 +115,7 @@ class GeometricSegmenter:
                                sensor_height=state.height_m)
         out[h < -1.0] = UNKNOWN
         if self.ground_roughness is not None:
-            h = self._rough_ground(h, grid.flat(ij), grid.size)
+            h = self._rough_ground(h, grid.flat(ij))
         above = np.flatnonzero(h >= self.ground_band)
         if len(above):
             cells = grid.flat(ij[above])
@@ -126,18 +126,18 @@ class GeometricSegmenter:
                 self._porous_columns(view, seen, ij, grid, out)
         return out
 
-    def _rough_ground(self, h: np.ndarray, cells: np.ndarray, size: int) -> np.ndarray:
-        """h (N,) with the ground-band points (-0.5 m <= h < ground_band) of rough columns (cells (N,)
-        of the size x size grid of `cell` columns; at least 5 such points whose heights spread more
+    def _rough_ground(self, h: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """h (N,) with the ground-band points (-0.5 m <= h < ground_band) of rough columns (cells (N,),
+        flat indices of the `cell` columns; at least 5 such points whose heights spread more
         than ground_roughness m, standard deviation) lifted above the band: Patchwork++ takes low
         bushes and the foot of a hedge for ground, and the column's ground height then runs through
         them; a road, a pavement, grass are flat within a few centimetres of it."""
         band = np.flatnonzero((h >= -0.5) & (h < self.ground_band))
         c, hb = cells[band], h[band].astype(np.float64)
-        n = np.bincount(c, minlength=size * size)
-        mean = np.bincount(c, weights=hb, minlength=len(n)) / np.maximum(n, 1)
-        var = np.bincount(c, weights=hb * hb, minlength=len(n)) / np.maximum(n, 1) - mean * mean
-        rough = band[((n >= 5) & (var > self.ground_roughness ** 2))[c]]
+        n = np.bincount(c)[c]  # per band point (so n >= 1): its column's count, then mean and variance
+        mean = np.bincount(c, weights=hb)[c] / n
+        var = np.bincount(c, weights=hb * hb)[c] / n - mean * mean
+        rough = band[(n >= 5) & (var > self.ground_roughness ** 2)]
         h = h.copy()
         h[rough] = np.maximum(h[rough], 0.0) + self.ground_band
         return h
@@ -200,7 +200,7 @@ class GeometricSegmenter:
         c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]  # all candidates at once: (A, K)
         i = np.floor((sample[:, 0] * c + sample[:, 1] * s) / self.cell).astype(np.int64)
         j = np.floor((sample[:, 1] * c - sample[:, 0] * s) / self.cell).astype(np.int64)
-        keys = np.sort(i * (4 * int(self.radius / self.cell) + 8) + j, axis=1)
+        keys = np.sort((i * (4 * int(self.radius / self.cell) + 8) + j).astype(np.int32), axis=1)  # int32 sorts faster
         counts = 1 + np.count_nonzero(np.diff(keys, axis=1), axis=1)  # occupied cells per candidate
         a = angles[int(np.argmin(counts))]
         if a == 0.0:
