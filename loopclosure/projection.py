@@ -19,27 +19,30 @@ from __future__ import annotations
 import numpy as np
 
 from loopclosure.semantics.attributes import STATIC_ATTRIBUTES
+from loopclosure.types import LocalMap
 
 PROXIMITY, INCIDENCE = 0, 1
 
 
-def grid_indices(points: np.ndarray, n: int, zoom: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rows, cols, ranges) of (N,3) points on the n x n grid."""
+def grid_indices(points: np.ndarray, n: int, zoom: float = 1.0,
+                 azimuth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, ranges) of (N,3) points on the n x n grid; azimuth: the points' (N,), radians in
+    [0, 2 pi) (`LocalMap.azimuth`), computed here when None."""
     r = np.sqrt(np.einsum("ij,ij->i", points, points))
     safe = np.maximum(r, 1e-9)
     theta = np.arccos(np.clip(points[:, 2] / safe, -1.0, 1.0))
     theta = np.clip(np.pi / 2 + zoom * (theta - np.pi / 2), 0.0, np.pi)
-    phi = np.mod(np.arctan2(np.ascontiguousarray(points[:, 1]), np.ascontiguousarray(points[:, 0])), 2 * np.pi)
+    phi = LocalMap(points).azimuth() if azimuth is None else azimuth
     rows = np.rint(theta / np.pi * (n - 1)).astype(np.int64)
     cols = np.rint(phi / (2 * np.pi) * n).astype(np.int64) % n
     return rows, cols, r
 
 
 def _closest_per_cell(points: np.ndarray, group: np.ndarray, groups: int, n: int, max_range: float,
-                      zoom: float) -> tuple[np.ndarray, np.ndarray]:
+                      zoom: float, azimuth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """(groups, n*n) range of the closest point per cell (inf when empty) and (groups, n*n, 3) that
     point, for points (N,3) in groups (N,) 0..groups-1 (others ignored); one pass for all groups."""
-    rows, cols, r = grid_indices(points, n, zoom)
+    rows, cols, r = grid_indices(points, n, zoom, azimuth)
     keep = (r < max_range) & (r > 0) & (group >= 0) & (group < groups)
     kept = np.flatnonzero(keep)  # (indexing 1-D arrays: a boolean mask over (N,3) rows is slow)
     cell = group[kept].astype(np.int64) * (n * n) + rows[kept] * n + cols[kept]
@@ -79,8 +82,10 @@ def _incidence(xyz: np.ndarray) -> np.ndarray:
 
 
 def spherical_projection(points: np.ndarray, attributes: np.ndarray, n: int = 60, max_range: float = 50.0,
-                         zoom: float = 1.0, classes: tuple[int, ...] = STATIC_ATTRIBUTES) -> np.ndarray:
-    """(len(classes), 2, n, n) float32 grids of (N,3) sensor-frame points with (N,) attributes."""
+                         zoom: float = 1.0, classes: tuple[int, ...] = STATIC_ATTRIBUTES,
+                         azimuth: np.ndarray | None = None) -> np.ndarray:
+    """(len(classes), 2, n, n) float32 grids of (N,3) sensor-frame points with (N,) attributes;
+    azimuth: see `grid_indices`."""
     points = np.asarray(points, dtype=np.float64)
     attributes = np.asarray(attributes)
     if len(points) != len(attributes):
@@ -88,7 +93,8 @@ def spherical_projection(points: np.ndarray, attributes: np.ndarray, n: int = 60
     out = np.zeros((len(classes), 2, n, n), dtype=np.float32)
     lut = np.full(256, -1, dtype=np.int64)
     lut[list(classes)] = np.arange(len(classes))
-    best, xyz = _closest_per_cell(points, lut[attributes.astype(np.uint8)], len(classes), n, max_range, zoom)
+    best, xyz = _closest_per_cell(points, lut[attributes.astype(np.uint8)], len(classes), n, max_range, zoom,
+                                 azimuth)
     for k in range(len(classes)):
         occupied = np.isfinite(best[k])
         out[k, PROXIMITY].flat[occupied] = 1.0 - best[k][occupied] / max_range

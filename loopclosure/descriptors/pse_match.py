@@ -110,7 +110,7 @@ class PSEMatch:
             zero = np.zeros(self.cfg.dim, dtype=np.float32)
             return Description(zero, zero, yaw_profiles(np.zeros((2, self.cfg.grid), np.float32)))
         grids = spherical_projection(local_map.points, attributes, n=self.cfg.grid, max_range=self.cfg.max_range,
-                                     zoom=self.cfg.zoom)
+                                     zoom=self.cfg.zoom, azimuth=local_map.azimuth())
         vector = self.describe_grids(grids[None])[0].astype(np.float32)
         rows = [STATIC_ATTRIBUTES.index(STRUCTURE), STATIC_ATTRIBUTES.index(OBJECT)]
         profile = grids[rows, PROXIMITY].mean(axis=1).astype(np.float32)  # (2, n) mean over rows

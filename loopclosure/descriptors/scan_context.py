@@ -94,24 +94,29 @@ class ScanContext:
 
     def matrix(self, points: np.ndarray) -> np.ndarray:
         """(num_rings, num_sectors) float32 max-height image of (N,3) points in the sensor frame."""
-        x, y, z = _columns(points)
+        return self._matrix(_columns(points))
+
+    def _matrix(self, xyz: tuple[np.ndarray, np.ndarray, np.ndarray], azimuth: np.ndarray | None = None) -> np.ndarray:
+        """`matrix` of the points' columns xyz (`_columns`); azimuth (N,): theirs (`LocalMap.azimuth`), or None."""
+        x, y, z = xyz
         rng = np.hypot(x, y)
         keep = (rng < self.max_range) & np.isfinite(rng) & np.isfinite(z)
         out = np.zeros(self.num_rings * self.num_sectors, dtype=np.float64)
         if int(keep.sum()) < self.min_points:
             logger.debug("scan-context: %d points in range < %d, empty description", keep.sum(), self.min_points)
             return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
+        keep = np.flatnonzero(keep)
+        azimuth = np.mod(np.arctan2(y[keep], x[keep]), 2.0 * np.pi) if azimuth is None else azimuth[keep]
         height = np.maximum(z[keep] + self.lidar_height, 0.0)  # below-ground returns read as empty
-        self._bin_max(out, rng[keep], x[keep], y[keep], height)
+        np.maximum.at(out, self._cells(rng[keep], azimuth), height)
         return out.reshape(self.num_rings, self.num_sectors).astype(np.float32)
 
-    def _bin_max(self, out: np.ndarray, rng: np.ndarray, x: np.ndarray, y: np.ndarray, height: np.ndarray) -> None:
-        """Raise out (num_rings * num_sectors,) to the heights (K,) of points at x, y (K,) from
-        the origin, rng (K,) their horizontal range, each under max_range, in their ring and sector."""
+    def _cells(self, rng: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
+        """(K,) ring * num_sectors + sector of points at horizontal range rng (K,) from the origin,
+        each under max_range, and azimuth (K,), radians in [0, 2 pi)."""
         ring = np.minimum((rng / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
-        azimuth = np.mod(np.arctan2(y, x), 2.0 * np.pi)
         sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
-        np.maximum.at(out, ring * self.num_sectors + sector, height)
+        return ring * self.num_sectors + sector
 
     _GRID_CELL_M = 0.5  # the max-height grid the virtual origins' matrices are drawn from
 
@@ -128,10 +133,7 @@ class ScanContext:
             for k, dx in enumerate(self.offsets_m[1:]):
                 rng = np.hypot(x - dx, y)
                 inside = np.flatnonzero(rng < self.max_range)
-                ring = np.minimum((rng[inside] / self.max_range * self.num_rings).astype(np.int64), self.num_rings - 1)
-                azimuth = np.mod(np.arctan2(y[inside], x[inside] - dx), 2.0 * np.pi)
-                sector = np.minimum((azimuth / self.sector_width).astype(np.int64), self.num_sectors - 1)
-                tables[k, inside] = ring * self.num_sectors + sector
+                tables[k, inside] = self._cells(rng[inside], np.mod(np.arctan2(y[inside], x[inside] - dx), 2.0 * np.pi))
             self._tables = tables
         return self._tables
 
@@ -139,8 +141,12 @@ class ScanContext:
         """(2 * len(shifts_m), num_rings, num_sectors) float32: the max-height image around the
         virtual origins (+s, 0), (-s, 0) for each s of shifts_m, drawn from the points' 0.5 m
         max-height grid (cell centres binned like points, through `_shift_tables`)."""
+        return self._shifted_matrices(_columns(points))
+
+    def _shifted_matrices(self, xyz: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+        """`shifted_matrices` of the points' columns xyz (`_columns`)."""
         cell, reach = self._GRID_CELL_M, self.max_range + max(self.shifts_m)
-        x, y, z = _columns(points)
+        x, y, z = xyz
         keep = np.isfinite(z) & (np.abs(x) < reach) & (np.abs(y) < reach)  # NaN compares False
         out = np.zeros((2 * len(self.shifts_m), self.num_rings * self.num_sectors), dtype=np.float64)
         if int(np.count_nonzero(keep)) < self.min_points:
@@ -159,13 +165,14 @@ class ScanContext:
 
     def describe(self, local_map: LocalMap) -> Description:
         """Description of a local map given in the keyframe's sensor frame (see module docstring)."""
-        sc = self.matrix(local_map.points)
+        xyz = _columns(local_map.points)
+        sc = self._matrix(xyz, local_map.azimuth())
         ring_key = sc.mean(axis=1)
         harmonics = np.abs(np.fft.rfft(sc, axis=1))[:, 1 : 1 + self.num_harmonics] / self.num_sectors
         vector = np.concatenate([ring_key, harmonics.ravel()]).astype(np.float32)
         extra = sc
         if self.shifts_m:
-            extra = np.concatenate([sc[None], self.shifted_matrices(local_map.points)])
+            extra = np.concatenate([sc[None], self._shifted_matrices(xyz)])
         return Description(vector=vector, key=ring_key.astype(np.float32), extra=extra)
 
     def column_distances(self, query: np.ndarray, match: np.ndarray) -> np.ndarray:

@@ -358,17 +358,19 @@ class _Components:
 
     def extents(self) -> tuple[np.ndarray, np.ndarray]:
         """(length, width) (n,) metres of each component along its principal axes (plus one cell)."""
-        from scipy import ndimage
-
         x, y = self.grid.centres(self.cells)
         dx, dy = x - self._mean(x)[self.id], y - self._mean(y)[self.id]
         theta = 0.5 * np.arctan2(2 * self._mean(dx * dy), self._mean(dx * dx) - self._mean(dy * dy))
         c, s = np.cos(theta)[self.id], np.sin(theta)[self.id]
         a, b = dx * c + dy * s, dy * c - dx * s
-        lab, index = self.id + 1, np.arange(1, self.n + 1)
-        span_a = ndimage.maximum(a, lab, index) - ndimage.minimum(a, lab, index)
-        span_b = ndimage.maximum(b, lab, index) - ndimage.minimum(b, lab, index)
-        return np.asarray(span_a) + self.grid.cell, np.asarray(span_b) + self.grid.cell
+        return self._span(a) + self.grid.cell, self._span(b) + self.grid.cell
+
+    def _span(self, v: np.ndarray) -> np.ndarray:
+        """(n,) max - min of each component's values v (one per column of the component)."""
+        top, bottom = np.full(self.n, -np.inf), np.full(self.n, np.inf)
+        np.maximum.at(top, self.id, v)
+        np.minimum.at(bottom, self.id, v)
+        return top - bottom
 
     def _mean(self, v: np.ndarray) -> np.ndarray:
         return np.bincount(self.id, weights=v, minlength=self.n) / self.size
