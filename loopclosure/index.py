@@ -3,7 +3,8 @@
 Retrieval is exact Euclidean nearest neighbours on `Description.key` over the eligible history:
 a faiss flat L2 index when faiss is installed (keys enter it in batches, entries added since are
 scanned by brute force), else numpy brute force. The top `num_candidates` are re-ranked by the
-descriptor's own `distance`, which may also estimate the relative yaw. Keys, ids and stamps live in
+descriptor's own `distance`, which may also estimate the relative yaw (a descriptor with virtual
+origins, pse-match-sc, gives the origin too: `distance_along`, `LoopCandidate.offset_m`). Keys, ids and stamps live in
 preallocated arrays that double when full, so a query costs O(history) arithmetic and no copies.
 """
 from __future__ import annotations
@@ -181,11 +182,15 @@ class DescriptorIndex:
         if not mask.any():
             return []
         key = self._key(description)
+        along = getattr(self.descriptor, "distance_along", None)  # descriptors with virtual origins
         candidates = []
         for i in self._nearest(key, mask, self.num_candidates):
-            dist, yaw = self.descriptor.distance(description, self._descriptions[i])
+            if along is not None:
+                dist, yaw, offset = along(description, self._descriptions[i])
+            else:
+                (dist, yaw), offset = self.descriptor.distance(description, self._descriptions[i]), 0.0
             if self.max_distance is None or dist <= self.max_distance:
                 candidates.append(LoopCandidate(query=int(keyframe_id), match=int(self._ids[i]),
-                                                distance=float(dist), yaw=yaw))
+                                                distance=float(dist), yaw=yaw, offset_m=float(offset)))
         candidates.sort(key=lambda c: c.distance)
         return candidates

@@ -43,12 +43,15 @@ class LoopCandidate:
     distance: descriptor distance (smaller is more similar).
     yaw: estimated heading of the query sensor in the match sensor frame, radians, or None
         when the descriptor does not estimate it.
+    offset_m: where along the match's heading (x of its sensor frame, m) the descriptor saw the
+        query best from, for descriptors with virtual origins (`distance_along`); 0: its own.
     """
 
     query: int
     match: int
     distance: float
     yaw: float | None = None
+    offset_m: float = 0.0
 
 
 @dataclass

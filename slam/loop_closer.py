@@ -113,7 +113,7 @@ class LoopCloser:
                        same_frame) -> list[LoopCandidate]:
         """candidates ranked by their distance from their own origins, with the keyframes their
         shifted origins point at: a candidate the descriptor matched from a virtual origin o m
-        along its heading (`offset_m`: pse-match-sc's shifted Scan Context) keeps its distance
+        along its heading (its `offset_m`: pse-match-sc's shifted Scan Context) keeps its distance
         from its own origin, and the keyframe of its drive (within NEAREST_ALONG keyframes of it,
         eligible, this run's) nearest in the graph to that point joins with its own; nearest
         first, one per keyframe. A SLAM database holds a keyframe every few metres, so the one
@@ -130,7 +130,7 @@ class LoopCloser:
             return LoopCandidate(query=kf.id, match=int(match), distance=float(dist), yaw=yaw)
 
         for cand in candidates:
-            offset = self.descriptor.offset_m(description, self.index.description(cand.match))
+            offset = cand.offset_m
             found = [cand]
             if offset != 0.0:
                 found = [own(cand.match)]

@@ -89,6 +89,25 @@ def test_scan_context_revisit_with_yaw():
     out = index.query(20, 20.0, query)
     assert out[0].match == 3
     assert abs(np.angle(np.exp(1j * (out[0].yaw - yaw)))) <= sc.sector_width
+    assert out[0].offset_m == 0.0  # no virtual origins
+
+
+def test_candidates_carry_the_origin_a_shifted_scan_context_saw_them_from():
+    """With virtual origins, a place revisited 8 m further along its heading comes back first,
+    with the origin its distance took (6 or 9 m ahead), the one `distance_along` gives."""
+    from test_scan_context import local_map, make_scene
+
+    sc = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0))
+    index = DescriptorIndex(sc, num_candidates=8, exclusion_keyframes=2, exclusion_seconds=0.0)  # all re-ranked
+    scenes = [make_scene(seed) for seed in range(8)]
+    stored = [sc.describe(local_map(world, np.eye(4), radius=70.0)) for world in scenes]
+    for i, d in enumerate(stored):
+        index.add(i, float(i), d)
+    query = sc.describe(local_map(scenes[3], make(rot_z(0.0), [8.0, 0.0, 0.0])))
+    out = index.query(20, 20.0, query)
+    assert out[0].match == 3 and out[0].offset_m in (6.0, 9.0)
+    for c in out:
+        assert (c.distance, c.yaw, c.offset_m) == sc.distance_along(query, stored[c.match])
 
 
 class HeadKeyDescriptor(EuclideanDescriptor):

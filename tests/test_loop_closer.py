@@ -173,16 +173,14 @@ def test_the_score_is_the_rescored_distance_and_verification_goes_by_the_distanc
 
 
 class _ShiftedDescriptor:
-    """Stands in for pse-match-sc: keyframe k's 'description' is k; the query looks best from
-    `offsets[k]` m along k's heading, and its distance to keyframe k is `dists[k]`."""
+    """Stands in for pse-match-sc: keyframe k's 'description' is k; its distance from the
+    query's to keyframe k is `dists[k]` (from its own origin; the candidates carry the origin the
+    index saw the query best from)."""
 
     shifts_m = (3.0, 6.0)
 
-    def __init__(self, offsets: dict, dists: dict):
-        self.offsets, self.dists = offsets, dists
-
-    def offset_m(self, query, match) -> float:
-        return self.offsets.get(match, 0.0)
+    def __init__(self, dists: dict):
+        self.dists = dists
 
     def distance(self, query, match, own=False):
         assert own  # a replacement is compared from its own origin
@@ -213,11 +211,13 @@ def test_a_candidate_matched_from_a_shifted_origin_brings_in_the_keyframe_neares
     lc.keyframes = [Keyframe(k, 3 * k, 0.3 * k, poses[k], travelled=2.0 * k) for k in range(40)]
     query = lc.keyframes[39]
     dists = {k: 0.5 + 0.01 * k for k in range(40)}
-    lc.descriptor = _ShiftedDescriptor({10: 6.0, 20: -4.0, 30: 6.0}, dists)
+    lc.descriptor = _ShiftedDescriptor(dists)
+    offsets = {10: 6.0, 20: -4.0, 30: 6.0}
     mask = np.ones(40, bool)
     mask[18] = False  # 20 - 4 m: keyframe 18, not eligible; 17 and 19 are 2 m from the point
     lc.index = _Index(mask)
-    cands = [LoopCandidate(39, m, d, 0.0) for m, d in ((10, 0.2), (5, 0.3), (20, 0.35), (13, 0.9), (30, 0.4))]
+    cands = [LoopCandidate(39, m, d, 0.0, offsets.get(m, 0.0))
+             for m, d in ((10, 0.2), (5, 0.3), (20, 0.35), (13, 0.9), (30, 0.4))]
     out = lc._nearest_along(query, 39, cands, lambda k: poses[k], None)
     got = {c.match: c.distance for c in out}
     assert got[13] == pytest.approx(dists[13])  # brought in by 10, its own distance (the 0.9 duplicate dropped)

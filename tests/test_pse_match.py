@@ -225,6 +225,10 @@ def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_d
     w = fused.sc_weight
     expect = (1 - w) * d_pse / pse.default_max_distance + w * d_sc / sc.default_max_distance
     assert fused.distance(da, db)[0] == pytest.approx(expect, rel=1e-5)
+    # distance_along: the same distance and yaw, and the origin Scan Context's part took
+    along = fused.distance_along(da, db)
+    assert along[:2] == fused.distance(da, db)
+    assert along[2] == sc.distance_along(sc.describe(a), sc.describe(b))[2] and along[2] in sc.offsets_m
     even = get_descriptor("pse-match-sc", sc_weight=0.5)
     assert even.distance(even.describe(a), even.describe(b))[0] == pytest.approx(
         0.5 * d_pse / pse.default_max_distance + 0.5 * d_sc / sc.default_max_distance, rel=1e-5)

@@ -127,10 +127,15 @@ def test_shifts_find_a_place_passed_further_along_the_heading(scene, ahead_m):
     assert m_plain.extra.shape == (plain.num_rings, plain.num_sectors)
     assert m_shift.extra.shape == (7, sc.num_rings, sc.num_sectors)
     pose = make(rot_z(np.radians(170.0)), [ahead_m, 0.0, 0.0])
-    d_plain, _ = plain.distance(plain.describe(local_map(scene, pose)), m_plain)
+    d_plain, yaw_plain = plain.distance(plain.describe(local_map(scene, pose)), m_plain)
     d_shift, yaw = sc.distance(sc.describe(local_map(scene, pose)), m_shift)
     assert d_shift < 0.5 * d_plain
     assert abs(np.angle(np.exp(1j * (yaw - np.radians(170.0))))) <= 2 * sc.sector_width
+    # distance_along: the same distance and yaw, and the origin it took, on the query's side
+    along = sc.distance_along(sc.describe(local_map(scene, pose)), m_shift)
+    assert along[:2] == (d_shift, yaw)
+    assert along[2] in (6.0, 9.0) if ahead_m > 0 else along[2] in (-6.0, -9.0)
+    assert plain.distance_along(plain.describe(local_map(scene, pose)), m_plain) == (d_plain, yaw_plain, 0.0)
     # shift_cost: the best origin (the 6 or 9 m one) pays its metres; a cost that outweighs the gain
     # leaves the sensor's own origin, the plain distance
     costly = get_descriptor("scan-context", max_range=50.0, shifts_m=(3.0, 6.0, 9.0), shift_cost=0.01)

@@ -122,29 +122,33 @@ class PseMatchScanContext:
         return extra[start:].reshape(bev.SIZE, bev.SIZE)
 
     def part_distances(self, query: Description, match: Description,
-                       own: bool = False) -> tuple[float, float, float | None]:
+                       own: bool = False) -> tuple[float, float, float | None, float]:
         """(PSE-Match's distance, Scan Context's, each divided by its descriptor's threshold; the
-        yaw); own: Scan Context against the match's own origin only, not its shifted ones."""
+        yaw; Scan Context's origin, `ScanContext.distance_along`); own: Scan Context against the
+        match's own origin only, not its shifted ones (the origin is then 0)."""
         (qp, qs), (mp, ms) = self._parts(query), self._parts(match)
         d_pse, yaw_pse = self.pse.distance(qp, mp)
-        d_sc, yaw_sc = self.sc.distance(qs, ms, own)
+        d_sc, yaw_sc, offset = (*self.sc.distance(qs, ms, own=True), 0.0) if own else self.sc.distance_along(qs, ms)
         return (d_pse / self.pse.default_max_distance, d_sc / self.sc.default_max_distance,
-                yaw_pse if yaw_pse is not None else yaw_sc)
+                yaw_pse if yaw_pse is not None else yaw_sc, offset)
 
     @property
     def shifts_m(self) -> tuple[float, ...]:
         """Scan Context's virtual origins along the heading (`sc_shifts_m`)."""
         return self.sc.shifts_m
 
-    def offset_m(self, query: Description, match: Description) -> float:
-        """Scan Context's `offset_m`: where along the match's heading the query looks best from."""
-        return self.sc.offset_m(self._parts(query)[1], self._parts(match)[1])
-
     def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float | None]:
         """The re-ranking distance and the yaw (`part_distances`, own as there)."""
-        d_pse, d_sc, yaw = self.part_distances(query, match, own)
+        return self._fused(*self.part_distances(query, match, own))[:2]
+
+    def distance_along(self, query: Description, match: Description) -> tuple[float, float | None, float]:
+        """`distance`, and where along the match's heading the query looks best from (Scan
+        Context's origin, `ScanContext.distance_along`), from one comparison."""
+        return self._fused(*self.part_distances(query, match))
+
+    def _fused(self, d_pse: float, d_sc: float, yaw: float | None, offset: float) -> tuple[float, float | None, float]:
         w = self.sc_weight
-        return float((1 - w) * d_pse + w * d_sc), yaw
+        return float((1 - w) * d_pse + w * d_sc), yaw, offset
 
     def rescore(self, query: Description, match: Description, distance: float, yaw: float | None) -> float:
         """A ranked candidate's score: its `distance` + bev_weight * (1 - the grids' `bev.agreement`

@@ -209,11 +209,6 @@ class ScanContext:
         best = int(np.argmin(d.min(axis=1)))
         return d[best], float(offsets[best])
 
-    def offset_m(self, query: Description, match: Description) -> float:
-        """Where along the match's heading (x of its sensor frame, m) the query looks best from:
-        the virtual origin `distance` took, 0 for the match's own."""
-        return self._origin_distances(query, match)[1]
-
     def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float]:
         """(distance in [0, 2], yaw) with yaw the heading of the query sensor in the match sensor frame.
 
@@ -222,10 +217,19 @@ class ScanContext:
         wrapped to (-pi, pi], resolution one sector width. own: against the match's own origin
         only, not its shifted ones (see `shifts_m`).
         """
-        d, _ = self._origin_distances(query, match, own)
+        return self._best_turn(self._origin_distances(query, match, own)[0])
+
+    def distance_along(self, query: Description, match: Description) -> tuple[float, float, float]:
+        """(distance, yaw) as `distance` gives them, and where along the match's heading (x of its
+        sensor frame, m) the query looks best from: the virtual origin the distance took, 0 for
+        the match's own. One comparison for all three (the SLAM loop closer needs the origin)."""
+        d, offset = self._origin_distances(query, match)
+        return (*self._best_turn(d), offset)
+
+    def _best_turn(self, d: np.ndarray) -> tuple[float, float]:
+        """(distance, yaw) of the best column shift of (num_sectors,) column distances."""
         k = int(np.argmin(d))
-        yaw = float(np.angle(np.exp(1j * k * self.sector_width)))
-        return float(d[k]), yaw
+        return float(d[k]), float(np.angle(np.exp(1j * k * self.sector_width)))
 
 
 def _columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
