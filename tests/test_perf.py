@@ -62,6 +62,15 @@ def test_bench_pipeline_times_every_stage(tiny_world):
     assert report["loop_closure_adds"] == pytest.approx(report["wall_s"] / alone["wall_s"] - 1)
 
 
+def test_bench_pipeline_times_pse_match_sc_parts_inside_the_descriptor(tiny_world):
+    cfg = apply_overrides(load_config(), {"loop_closure.descriptor": "pse-match-sc"})
+    report = bench_pipeline(get_dataset("kitti", tiny_world, sequence="00"), cfg, num_scans=8, baseline=False)
+    stages = report["stages"]
+    for name in ("semantics", "projection", "network", "scan_context"):
+        assert stages[name]["inside"] == "descriptor" and stages[name]["calls"] == report["num_keyframes"], name
+        assert stages[name]["median_ms"] < stages["descriptor"]["median_ms"], name
+
+
 def test_bench_pipeline_in_one_process_gives_odometry_its_share(tiny_world):
     cfg = apply_overrides(load_config(), {**FAST, "odometry.background": False})
     report = bench_pipeline(get_dataset("kitti", tiny_world, sequence="00"), cfg, num_scans=12, baseline=False)

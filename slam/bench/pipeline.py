@@ -1,8 +1,9 @@
 """`pse-slam bench pipeline`: time per stage, per frame and per keyframe, of the full SLAM loop.
 
 The pipeline's own StageTimer is swapped for a `FrameTimer` that also notes which frame and which
-keyframe each sample belongs to; the descriptor's sub-steps (semantics, projection, network) and
-the keyframe local-map build are timed by wrapping them from outside, so the pipeline is unchanged.
+keyframe each sample belongs to; the descriptor's sub-steps (semantics, projection, network, and
+pse-match-sc's Scan Context part) and the keyframe local-map build are timed by wrapping them from
+outside, so the pipeline is unchanged.
 Keyframe stages are grouped per keyframe: from the start of one keyframe's loop closing (its
 descriptor) to the next's, which also holds the graph update that added the next keyframe.
 """
@@ -23,7 +24,7 @@ from slam.timing import StageTimer, peak_memory_mb
 
 FRAME_STAGES = ("read", "odometry", "odometry_wait", "deskew", "local_map")
 # (stage, parent): sub-stages are inside their parent's time and are not added to totals
-SUB_STAGES = {"semantics": "descriptor", "projection": "descriptor", "network": "descriptor",
+SUB_STAGES = {"semantics": "descriptor", "projection": "descriptor", "network": "descriptor", "scan_context": "descriptor",
               "local_map_build": "local_map"}
 LOOP_STAGES = ("descriptor", "retrieval", "verification", "graph_update")
 
@@ -75,9 +76,13 @@ def instrumented(pipeline: SlamPipeline, timer: FrameTimer):
     if closer is not None:
         closer.timer = timer
         desc = closer.descriptor
-        for method, stage in (("attributes", "semantics"), ("describe_grids", "network")):
-            if hasattr(desc, method):
-                setattr(desc, method, _timed(getattr(desc, method), timer, stage))
+        parts = [desc, getattr(desc, "pse", None), getattr(desc, "sc", None)]  # pse-match-sc: its two parts
+        for part in (p for p in parts if p is not None):
+            for method, stage in (("attributes", "semantics"), ("describe_grids", "network")):
+                if hasattr(part, method):
+                    setattr(part, method, _timed(getattr(part, method), timer, stage))
+        if parts[2] is not None:
+            parts[2].describe = _timed(parts[2].describe, timer, "scan_context")
         pse_match_module.spherical_projection = _timed(saved_projection, timer, "projection")
     try:
         yield
