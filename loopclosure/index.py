@@ -4,8 +4,9 @@ Retrieval is exact Euclidean nearest neighbours on `Description.key` over the el
 a faiss flat L2 index when faiss is installed (keys enter it in batches, entries added since are
 scanned by brute force), else numpy brute force. The top `num_candidates` are re-ranked by the
 descriptor's own `distance`, which may also estimate the relative yaw (a descriptor with virtual
-origins, pse-match-sc, gives the origin too: `distance_along`, `LoopCandidate.offset_m`). Keys, ids and stamps live in
-preallocated arrays that double when full, so a query costs O(history) arithmetic and no copies.
+origins, pse-match-sc, gives the origin too: `distance_along`, `LoopCandidate.offset_m`). Keys, ids
+and stamps live in preallocated arrays that double when full, so a query costs O(history)
+arithmetic and no copies.
 """
 from __future__ import annotations
 

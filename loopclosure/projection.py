@@ -19,20 +19,26 @@ from __future__ import annotations
 import numpy as np
 
 from loopclosure.semantics.attributes import STATIC_ATTRIBUTES
-from loopclosure.types import LocalMap
 
 PROXIMITY, INCIDENCE = 0, 1
 
 
+def point_azimuth(points: np.ndarray) -> np.ndarray:
+    """(N,) float64 azimuth of (N,3) points, radians in [0, 2 pi) counter-clockwise from +x: what
+    the projection and Scan Context both bin by (pse-match-sc computes it once for the two)."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.mod(np.arctan2(np.ascontiguousarray(p[:, 1]), np.ascontiguousarray(p[:, 0])), 2 * np.pi)
+
+
 def grid_indices(points: np.ndarray, n: int, zoom: float = 1.0,
                  azimuth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rows, cols, ranges) of (N,3) points on the n x n grid; azimuth: the points' (N,), radians in
-    [0, 2 pi) (`LocalMap.azimuth`), computed here when None."""
+    """(rows, cols, ranges) of (N,3) points on the n x n grid; azimuth: the points'
+    `point_azimuth`, computed here when None."""
     r = np.sqrt(np.einsum("ij,ij->i", points, points))
     safe = np.maximum(r, 1e-9)
     theta = np.arccos(np.clip(points[:, 2] / safe, -1.0, 1.0))
     theta = np.clip(np.pi / 2 + zoom * (theta - np.pi / 2), 0.0, np.pi)
-    phi = LocalMap(points).azimuth() if azimuth is None else azimuth
+    phi = point_azimuth(points) if azimuth is None else azimuth
     rows = np.rint(theta / np.pi * (n - 1)).astype(np.int64)
     cols = np.rint(phi / (2 * np.pi) * n).astype(np.int64) % n
     return rows, cols, r

@@ -20,16 +20,6 @@ class LocalMap:
     labels: np.ndarray | None = None
     view: np.ndarray | None = None
 
-    def azimuth(self) -> np.ndarray:
-        """(N,) float64 azimuth of each point, radians in [0, 2 pi) counter-clockwise from +x,
-        computed once per points array: Scan Context and PSE-Match's projection both bin by it."""
-        cached = self.__dict__.get("_azimuth")
-        if cached is None or cached[0] is not self.points:
-            p = np.asarray(self.points, dtype=np.float64)
-            azimuth = np.mod(np.arctan2(np.ascontiguousarray(p[:, 1]), np.ascontiguousarray(p[:, 0])), 2 * np.pi)
-            self.__dict__["_azimuth"] = cached = (self.points, azimuth)
-        return cached[1]
-
     def segmenter_view(self) -> np.ndarray:
         """The `view` to segment the map with (`Segmenter.segment`): its keyframe's sweep, or an
         empty one when it has none (a map is not one sweep: no porosity test)."""

@@ -157,27 +157,26 @@ def test_bad_shifts_are_refused():
         get_descriptor("scan-context", shifts_m=(0.0,))
 
 
-def test_shared_azimuth_follows_the_points_and_leaves_descriptions_as_they_were(scene):
-    """`LocalMap.azimuth` is computed once per points array and redone when the points change;
-    Scan Context and PSE-Match's projection describe with it exactly as from the points alone."""
-    from loopclosure.projection import spherical_projection
+def test_shared_azimuth_leaves_descriptions_as_they_were(scene):
+    """`point_azimuth` is each point's heading from the sensor; Scan Context and PSE-Match's
+    projection describe with it (pse-match-sc computes it once for both) exactly as from the points."""
+    from loopclosure.projection import point_azimuth, spherical_projection
 
-    m = local_map(scene, np.eye(4))
-    az = m.azimuth()
-    assert m.azimuth() is az  # cached
+    m = local_map(scene, make(rot_z(np.radians(90.0)), np.zeros(3)))
+    az = point_azimuth(m.points)
     assert az.min() >= 0.0 and az.max() < 2 * np.pi
     r = np.hypot(m.points[:, 0], m.points[:, 1])
     off = r > 0
     np.testing.assert_allclose(r[off] * np.cos(az[off]), m.points[off, 0], atol=1e-6)
     np.testing.assert_allclose(r[off] * np.sin(az[off]), m.points[off, 1], atol=1e-6)
-    turned = local_map(scene, make(rot_z(np.radians(90.0)), np.zeros(3)))
-    m.points = turned.points
-    np.testing.assert_array_equal(m.azimuth(), turned.azimuth())  # not the stale one
 
     sc = get_descriptor("scan-context", shifts_m=(3.0,))
-    d = sc.describe(m)
-    np.testing.assert_array_equal(d.extra[0], sc.matrix(m.points))
-    np.testing.assert_array_equal(d.extra[1:], sc.shifted_matrices(m.points))
+    for d in (sc.describe(m, az), sc.describe(m)):
+        np.testing.assert_array_equal(d.extra[0], sc.matrix(m.points))
+        np.testing.assert_array_equal(d.extra[1:], sc.shifted_matrices(m.points))
     attributes = np.arange(len(m.points)) % 3  # ground, structure, object
-    np.testing.assert_array_equal(spherical_projection(m.points, attributes, azimuth=m.azimuth()),
+    np.testing.assert_array_equal(spherical_projection(m.points, attributes, azimuth=az),
                                   spherical_projection(m.points, attributes))
+    with pytest.raises(AssertionError):  # the azimuth matters: a wrong one gives other grids
+        np.testing.assert_array_equal(spherical_projection(m.points, attributes, azimuth=np.mod(az + 1.0, 2 * np.pi)),
+                                      spherical_projection(m.points, attributes))

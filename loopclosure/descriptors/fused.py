@@ -30,6 +30,7 @@ import numpy as np
 from loopclosure import bev
 from loopclosure.descriptors.pse_match import PSEMatch
 from loopclosure.descriptors.scan_context import ScanContext
+from loopclosure.projection import point_azimuth
 from loopclosure.types import Description, LocalMap
 
 
@@ -73,7 +74,8 @@ class PseMatchScanContext:
         """vector: PSE-Match's then Scan Context's; extra: one flat float32 array (so sessions can
         save it) of PSE-Match's azimuth profiles, the Scan Context matrix, then (bev_weight > 0) the
         map's bird's-eye-view grid (`bev.bev_grid`)."""
-        p, s = self.pse.describe(local_map), self.sc.describe(local_map)
+        azimuth = point_azimuth(local_map.points)  # both parts bin by it: computed once
+        p, s = self.pse.describe(local_map, azimuth), self.sc.describe(local_map, azimuth)
         vector = np.concatenate([p.vector, s.vector]).astype(np.float32)
         parts = [np.asarray(p.extra, np.float32).ravel(), np.asarray(s.extra, np.float32).ravel()]
         if self.bev_weight > 0:

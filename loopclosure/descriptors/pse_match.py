@@ -102,7 +102,8 @@ class PSEMatch:
         with torch.no_grad():
             return self.model(torch.as_tensor(np.asarray(grids, dtype=np.float32)))[0].numpy()
 
-    def describe(self, local_map: LocalMap) -> Description:
+    def describe(self, local_map: LocalMap, azimuth: np.ndarray | None = None) -> Description:
+        """azimuth: the map's `point_azimuth`, when the caller has it (pse-match-sc shares it)."""
         attributes = self.attributes(local_map)
         static = np.isin(attributes, STATIC_ATTRIBUTES)
         if int(static.sum()) < self.min_points:
@@ -110,7 +111,7 @@ class PSEMatch:
             zero = np.zeros(self.cfg.dim, dtype=np.float32)
             return Description(zero, zero, yaw_profiles(np.zeros((2, self.cfg.grid), np.float32)))
         grids = spherical_projection(local_map.points, attributes, n=self.cfg.grid, max_range=self.cfg.max_range,
-                                     zoom=self.cfg.zoom, azimuth=local_map.azimuth())
+                                     zoom=self.cfg.zoom, azimuth=azimuth)
         vector = self.describe_grids(grids[None])[0].astype(np.float32)
         rows = [STATIC_ATTRIBUTES.index(STRUCTURE), STATIC_ATTRIBUTES.index(OBJECT)]
         profile = grids[rows, PROXIMITY].mean(axis=1).astype(np.float32)  # (2, n) mean over rows

@@ -97,7 +97,7 @@ class ScanContext:
         return self._matrix(_columns(points))
 
     def _matrix(self, xyz: tuple[np.ndarray, np.ndarray, np.ndarray], azimuth: np.ndarray | None = None) -> np.ndarray:
-        """`matrix` of the points' columns xyz (`_columns`); azimuth (N,): theirs (`LocalMap.azimuth`), or None."""
+        """`matrix` of the points' columns xyz (`_columns`); azimuth (N,): theirs (`point_azimuth`), or None."""
         x, y, z = xyz
         rng = np.hypot(x, y)
         keep = (rng < self.max_range) & np.isfinite(rng) & np.isfinite(z)
@@ -163,10 +163,11 @@ class ScanContext:
             np.maximum.at(out[k], table[inside], height[inside])
         return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
 
-    def describe(self, local_map: LocalMap) -> Description:
-        """Description of a local map given in the keyframe's sensor frame (see module docstring)."""
+    def describe(self, local_map: LocalMap, azimuth: np.ndarray | None = None) -> Description:
+        """Description of a local map given in the keyframe's sensor frame (see module docstring);
+        azimuth: its points' `projection.point_azimuth`, when the caller has it."""
         xyz = _columns(local_map.points)
-        sc = self._matrix(xyz, local_map.azimuth())
+        sc = self._matrix(xyz, azimuth)
         ring_key = sc.mean(axis=1)
         harmonics = np.abs(np.fft.rfft(sc, axis=1))[:, 1 : 1 + self.num_harmonics] / self.num_sectors
         vector = np.concatenate([ring_key, harmonics.ravel()]).astype(np.float32)

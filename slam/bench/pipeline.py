@@ -24,8 +24,8 @@ from slam.timing import StageTimer, peak_memory_mb
 
 FRAME_STAGES = ("read", "odometry", "odometry_wait", "deskew", "local_map")
 # (stage, parent): sub-stages are inside their parent's time and are not added to totals
-SUB_STAGES = {"semantics": "descriptor", "projection": "descriptor", "network": "descriptor", "scan_context": "descriptor",
-              "local_map_build": "local_map"}
+SUB_STAGES = {"semantics": "descriptor", "projection": "descriptor", "network": "descriptor",
+              "scan_context": "descriptor", "local_map_build": "local_map"}
 LOOP_STAGES = ("descriptor", "retrieval", "verification", "graph_update")
 
 
