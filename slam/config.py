@@ -248,6 +248,9 @@ class PseMatchScConfig(Section):
                                      "candidate seen from virtual origins this far (m) ahead of and behind it along "
                                      "its heading, and keeps the best (a place passed a few metres further along the "
                                      "road); empty: off")
+    sc_lateral_m: tuple[float, ...] = Field(
+        (3.0,), description="pse-match-sc: ... and from virtual origins this far (m) to either side of its "
+                            "heading (a revisit in the other direction drives the other lane); empty: off")
     sc_shift_cost: float = Field(0.02, ge=0, description="pse-match-sc: ... each virtual origin's Scan Context "
                                  "distance is raised by this per metre of its shift, so a keyframe seen from its own "
                                  "origin wins where one is near (a SLAM run's dense keyframes) and a shifted one only "

@@ -119,7 +119,9 @@ class LoopCloser:
         first, one per keyframe. A SLAM database holds a keyframe every few metres, so the one
         nearest the query should win on its own view, not a neighbour seen from a shifted one
         (the loop then overlaps more, and retrieval's top-1 is the nearest keyframe); the shifts
-        still bring in a keyframe the query's search did not reach."""
+        still bring in a keyframe the query's search did not reach. A candidate matched from an
+        origin across its heading (`sc_lateral_m`: the other lane) keeps that distance: its drive
+        has no keyframe nearer that origin (a drive runs along the road)."""
         if not getattr(self.descriptor, "shifts_m", ()) or graph_pose is None or not candidates:
             return candidates
         eligible = self.index.eligible(kf.id, kf.stamp)

@@ -59,19 +59,25 @@ def test_rescore_adds_the_bev_term_only_where_it_can():
 
 def test_descriptions_saved_without_shifts_still_parse_and_compare():
     """A session saved before pse-match-sc's Scan Context part had shifts (one matrix, with or
-    without the grid) still parses: its grid is found, and the distance to it is the one the old
-    descriptor gave."""
+    without the grid), or before it had lateral ones (7 matrices), still parses: its grid is found,
+    and the distance to it is the one the old descriptor gave."""
     from loopclosure.descriptors.base import get_descriptor
 
     world = make_scene(2)
-    new, old = get_descriptor("pse-match-sc"), get_descriptor("pse-match-sc", sc_shifts_m=())
-    assert new.sc.num_matrices == 7 and old.sc.num_matrices == 1
+    new, old = get_descriptor("pse-match-sc"), get_descriptor("pse-match-sc", sc_shifts_m=(), sc_lateral_m=())
+    assert new.sc.num_matrices == 9 and old.sc.num_matrices == 1
     seen_q = LocalMap(_seen(world, geometry.make(geometry.rot_z(2.0), [4.0, 2.0, 0.0])))
     dm = old.describe(LocalMap(_seen(world, np.eye(4))))
     dq_new, dq_old = new.describe(seen_q), old.describe(seen_q)
-    assert dq_new.extra.size == dm.extra.size + 6 * new.sc.num_rings * new.sc.num_sectors
+    assert dq_new.extra.size == dm.extra.size + 8 * new.sc.num_rings * new.sc.num_sectors
     np.testing.assert_array_equal(new.grid(dm), old.grid(dm))
     np.testing.assert_allclose(new.distance(dq_new, dm), old.distance(dq_old, dm), rtol=1e-4)
     bare = Description(dm.vector, dm.key, dm.extra[:-bev.SIZE * bev.SIZE])
     assert new.grid(bare) is None
     np.testing.assert_allclose(new.distance(dq_new, bare), old.distance(dq_old, dm), rtol=1e-4)
+    along = get_descriptor("pse-match-sc", sc_lateral_m=())  # sessions saved with the shifts along only
+    assert along.sc.num_matrices == 7
+    dm7 = along.describe(LocalMap(_seen(world, np.eye(4))))
+    assert new.grid(dm7) is not None
+    got, want = new.distance_along(dq_new, dm7), along.distance_along(along.describe(seen_q), dm7)
+    assert got[0] == pytest.approx(want[0], rel=1e-4) and got[2] == want[2]

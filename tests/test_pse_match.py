@@ -209,7 +209,8 @@ def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_d
     sc_weight (so it lies between them); a turned map stays near itself."""
     a, a2, b = place_maps
     fused, pse = get_descriptor("pse-match-sc"), get_descriptor("pse-match")
-    sc = get_descriptor("scan-context", shifts_m=fused.sc.shifts_m, shift_cost=fused.sc.shift_cost)  # its part
+    sc = get_descriptor("scan-context", shifts_m=fused.sc.shifts_m, shift_cost=fused.sc.shift_cost,
+                        lateral_m=fused.sc.lateral_m)  # its part
     da, db = fused.describe(a), fused.describe(b)
     np.testing.assert_allclose(da.key, sc.describe(a).key, rtol=1e-6)
     joint = get_descriptor("pse-match-sc", key="joint")
@@ -228,7 +229,7 @@ def test_pse_match_re_ranked_with_scan_context_is_yaw_invariant_and_mixes_both_d
     # distance_along: the same distance and yaw, and the origin Scan Context's part took
     along = fused.distance_along(da, db)
     assert along[:2] == fused.distance(da, db)
-    assert along[2] == sc.distance_along(sc.describe(a), sc.describe(b))[2] and along[2] in sc.offsets_m
+    assert along[2] == sc.distance_along(sc.describe(a), sc.describe(b))[2] and along[2] in sc.origins_m[:, 0]
     even = get_descriptor("pse-match-sc", sc_weight=0.5)
     assert even.distance(even.describe(a), even.describe(b))[0] == pytest.approx(
         0.5 * d_pse / pse.default_max_distance + 0.5 * d_sc / sc.default_max_distance, rel=1e-5)

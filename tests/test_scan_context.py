@@ -116,6 +116,29 @@ def test_shifted_origin_matrix_matches_the_translated_points(scene):
         assert plain.column_distances(other, shifted[k]).min() > 2 * plain.column_distances(exact, shifted[k]).min()
 
 
+def test_lateral_origins_match_the_translated_points_and_a_revisit_on_the_other_lane():
+    """Origins across the heading (lateral_m) come after the ones along it; each lateral matrix is
+    (nearly) the exact one of the points seen from (0, +-s); a reverse revisit 3 m to the side
+    compares far better with them, and its origin along the heading reads 0."""
+    world = make_scene(4)
+    sc = get_descriptor("scan-context", max_range=50.0, shifts_m=(6.0,), lateral_m=(3.0,))
+    plain = get_descriptor("scan-context", max_range=50.0)
+    np.testing.assert_array_equal(sc.origins_m, [[0, 0], [6, 0], [-6, 0], [0, 3], [0, -3]])
+    points = local_map(world, np.eye(4), radius=70.0).points
+    shifted = sc.shifted_matrices(points)
+    assert shifted.shape == (4, sc.num_rings, sc.num_sectors)
+    for k, dy in ((2, 3.0), (3, -3.0)):
+        exact = plain.matrix(points - np.array([0.0, dy, 0.0], np.float32))
+        assert plain.column_distances(exact, shifted[k]).min() < 0.1, dy
+    along = get_descriptor("scan-context", max_range=50.0, shifts_m=(6.0,))
+    match = sc.describe(local_map(world, np.eye(4), radius=70.0))
+    query = local_map(world, make(rot_z(np.pi), [0.0, 3.0, 0.0]))
+    d_lat, _, offset = sc.distance_along(sc.describe(query), match)
+    d_along = along.distance(along.describe(query), along.describe(local_map(world, np.eye(4), radius=70.0)))[0]
+    assert d_lat < 0.7 * d_along and offset == 0.0
+    assert d_lat == pytest.approx(sc.distance(sc.describe(query), match)[0])
+
+
 @pytest.mark.parametrize("ahead_m", [6.0, -8.0])
 def test_shifts_find_a_place_passed_further_along_the_heading(scene, ahead_m):
     """A revisit 6-8 m along the match's heading (turned, as on the way back): with shifts its
@@ -155,6 +178,8 @@ def test_bad_shifts_are_refused():
 
     with pytest.raises(ConfigError, match="shifts_m"):
         get_descriptor("scan-context", shifts_m=(0.0,))
+    with pytest.raises(ConfigError, match="lateral_m"):
+        get_descriptor("scan-context", lateral_m=(90.0,))
 
 
 def test_shared_azimuth_leaves_descriptions_as_they_were(scene):

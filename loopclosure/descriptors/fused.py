@@ -11,7 +11,8 @@ maps of SLAM runs of a world family no training saw (`python -m slam.bench.fusio
 azimuth-profile estimate, Scan Context's column shift when PSE-Match has none. Both stay invariant to
 the sensor's heading. Scan Context's part compares the query with the match seen from virtual
 origins a few metres along the match's heading too (`sc_shifts_m`, see scan_context.py), so a
-place passed further along the road still matches.
+place passed further along the road still matches, and from origins a lane's width to either side
+(`sc_lateral_m`), so a revisit in the other direction, on the other lane, does.
 
 `rescore` gives a ranked candidate its score: the distance plus a bird's-eye-view check
 (loopclosure/bev.py: the two places' grids of points above the ground, correlated at the best
@@ -46,8 +47,9 @@ class PseMatchScanContext:
     """pse_match, scan_context: the parameters of each (the config's loop_closure.pse_match and
     loop_closure.scan_context sections); sc_weight: Scan Context's share of the distance (0..1);
     key: the retrieval key, one of KEYS; bev_weight: the weight of the bird's-eye-view check in
-    `rescore` (0: off); sc_shifts_m, sc_shift_cost: Scan Context's virtual origins along the
-    heading and their cost per metre (its `shifts_m`, `shift_cost`; empty: none). See the module
+    `rescore` (0: off); sc_shifts_m, sc_lateral_m, sc_shift_cost: Scan Context's virtual origins
+    along and across the heading and their cost per metre (its `shifts_m`, `lateral_m`,
+    `shift_cost`; empty: none). See the module
     docstring."""
 
     name = "pse-match-sc"
@@ -55,7 +57,7 @@ class PseMatchScanContext:
 
     def __init__(self, pse_match: dict | None = None, scan_context: dict | None = None, sc_weight: float = 0.9,
                  key: str = "scan-context", bev_weight: float = 0.5, sc_shifts_m: tuple[float, ...] = (3.0, 6.0, 9.0),
-                 sc_shift_cost: float = 0.02):
+                 sc_shift_cost: float = 0.02, sc_lateral_m: tuple[float, ...] = (3.0,)):
         from slam.errors import ConfigError
 
         if not 0.0 <= sc_weight <= 1.0:
@@ -65,7 +67,8 @@ class PseMatchScanContext:
         if key not in KEYS:
             raise ConfigError(f"pse-match-sc: key must be one of {', '.join(KEYS)}, got {key!r}")
         self.pse = PSEMatch(**(pse_match or {}))
-        self.sc = ScanContext(**{**(scan_context or {}), "shifts_m": tuple(sc_shifts_m), "shift_cost": sc_shift_cost})
+        self.sc = ScanContext(**{**(scan_context or {}), "shifts_m": tuple(sc_shifts_m), "shift_cost": sc_shift_cost,
+                                 "lateral_m": tuple(sc_lateral_m)})
         self.sc_weight = sc_weight
         self.key = key
         self.bev_weight = float(bev_weight)
@@ -138,6 +141,11 @@ class PseMatchScanContext:
     def shifts_m(self) -> tuple[float, ...]:
         """Scan Context's virtual origins along the heading (`sc_shifts_m`)."""
         return self.sc.shifts_m
+
+    @property
+    def lateral_m(self) -> tuple[float, ...]:
+        """Scan Context's virtual origins across the heading (`sc_lateral_m`)."""
+        return self.sc.lateral_m
 
     def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float | None]:
         """The re-ranking distance and the yaw (`part_distances`, own as there)."""

@@ -9,9 +9,10 @@ frame). A cell holds the maximum of z + lidar_height over its points (0 for empt
 - vector: ring key followed by the magnitudes of the first `num_harmonics` non-constant DFT
   harmonics of every ring, divided by num_sectors. A yaw turn circularly shifts each row, which only
   changes DFT phases, so `vector` rows stay comparable by Euclidean distance whatever the heading.
-- extra: the (num_rings, num_sectors) float32 matrix, for `distance`; with `shifts_m`, a stack
-  (1 + 2 * len(shifts_m), num_rings, num_sectors): the matrix, then the same place drawn around
-  virtual origins +-s m along the sensor's x axis (the vehicle's heading) for each s of shifts_m.
+- extra: the (num_rings, num_sectors) float32 matrix, for `distance`; with `shifts_m` or
+  `lateral_m`, a stack (num_matrices, num_rings, num_sectors): the matrix, then the same place
+  drawn around virtual origins +-s m along the sensor's x axis (the vehicle's heading) for each s
+  of shifts_m, then +-s m across it (y) for each s of lateral_m (`origins_m`).
 
 Shifts (off by default, so "scan-context" is the published descriptor): a polar image changes
 with the sensor's position, so a place passed a few metres further along the road compares
@@ -21,8 +22,10 @@ T-RO 2021) made across the road; a revisit runs along the road, the axis a vehic
 faces. `shift_cost` raises each virtual origin's distance by that much per metre of its shift,
 so that a match seen from its own origin wins over a neighbour seen from a shifted one unless the
 shift buys clearly more (`distance(own=True)` leaves the shifts out; the SLAM loop closer ranks
-its dense keyframes that way, slam/loop_closer.py). The virtual matrices are drawn from a 0.5 m
-max-height grid of the points (fast, and within a cell of the exact bins).
+its dense keyframes that way, slam/loop_closer.py). `lateral_m` adds origins across the heading:
+a revisit in the other direction drives the other lane, a lane's width to the side, and the polar
+image's near rings change with that as much as with a shift along the road. The virtual matrices
+are drawn from a 0.5 m max-height grid of the points (fast, and within a cell of the exact bins).
 """
 from __future__ import annotations
 
@@ -58,6 +61,7 @@ class ScanContext:
         num_harmonics: int = 5,
         shifts_m: tuple[float, ...] = (),
         shift_cost: float = 0.0,
+        lateral_m: tuple[float, ...] = (),
     ):
         if num_rings < 1 or num_sectors < 2 or max_range <= 0:
             from slam.errors import ConfigError
@@ -70,22 +74,27 @@ class ScanContext:
         self.min_points = min_points
         self.num_harmonics = min(num_harmonics, num_sectors // 2)
         self.shifts_m = tuple(float(v) for v in shifts_m)
+        self.lateral_m = tuple(float(v) for v in lateral_m)
         self.shift_cost = float(shift_cost)
         self._tables: np.ndarray | None = None  # see _shift_tables
-        if any(not 0 < v < max_range for v in self.shifts_m):
-            from slam.errors import ConfigError
+        for name, values in (("shifts_m", self.shifts_m), ("lateral_m", self.lateral_m)):
+            if any(not 0 < v < max_range for v in values):
+                from slam.errors import ConfigError
 
-            raise ConfigError(f"scan-context: shifts_m must lie in (0, max_range), got {list(shifts_m)}")
+                raise ConfigError(f"scan-context: {name} must lie in (0, max_range), got {list(values)}")
 
     @property
-    def offsets_m(self) -> np.ndarray:
-        """(num_matrices,) x of each matrix's origin along the heading: 0, then +s, -s per shift."""
-        return np.array([0.0, *(v for s in self.shifts_m for v in (s, -s))])
+    def origins_m(self) -> np.ndarray:
+        """(num_matrices, 2) x, y of each matrix's origin in the sensor frame: (0, 0), then (+s, 0),
+        (-s, 0) per shift along the heading, then (0, +s), (0, -s) per lateral one."""
+        along = [(v, 0.0) for s in self.shifts_m for v in (s, -s)]
+        across = [(0.0, v) for s in self.lateral_m for v in (s, -s)]
+        return np.array([(0.0, 0.0), *along, *across])
 
     @property
     def num_matrices(self) -> int:
         """Matrices per description: the sensor's own and one per virtual origin."""
-        return 1 + 2 * len(self.shifts_m)
+        return 1 + 2 * (len(self.shifts_m) + len(self.lateral_m))
 
     @property
     def sector_width(self) -> float:
@@ -120,35 +129,41 @@ class ScanContext:
 
     _GRID_CELL_M = 0.5  # the max-height grid the virtual origins' matrices are drawn from
 
+    @property
+    def _reach(self) -> float:
+        """Half the side (m) of the max-height grid: max_range beyond the farthest origin."""
+        return self.max_range + float(np.abs(self.origins_m).max())
+
     def _shift_tables(self) -> np.ndarray:
-        """(2 * len(shifts_m), side * side) int32: the ring * num_sectors + sector of each cell centre
-        of the max-height grid seen from each virtual origin (`offsets_m[1:]`), -1 out of range.
+        """(num_matrices - 1, side * side) int32: the ring * num_sectors + sector of each cell centre
+        of the max-height grid seen from each virtual origin (`origins_m[1:]`), -1 out of range.
         The grid is fixed by the parameters, so this is computed once (a few MB)."""
         if self._tables is None:
-            cell, reach = self._GRID_CELL_M, self.max_range + max(self.shifts_m)
+            cell, reach = self._GRID_CELL_M, self._reach
             side = int(np.ceil(2 * reach / cell))
             i, j = np.divmod(np.arange(side * side), side)
             x, y = (i + 0.5) * cell - reach, (j + 0.5) * cell - reach
-            tables = np.full((2 * len(self.shifts_m), side * side), -1, dtype=np.int32)
-            for k, dx in enumerate(self.offsets_m[1:]):
-                rng = np.hypot(x - dx, y)
+            tables = np.full((self.num_matrices - 1, side * side), -1, dtype=np.int32)
+            for k, (dx, dy) in enumerate(self.origins_m[1:]):
+                rng = np.hypot(x - dx, y - dy)
                 inside = np.flatnonzero(rng < self.max_range)
-                tables[k, inside] = self._cells(rng[inside], np.mod(np.arctan2(y[inside], x[inside] - dx), 2.0 * np.pi))
+                azimuth = np.mod(np.arctan2(y[inside] - dy, x[inside] - dx), 2.0 * np.pi)
+                tables[k, inside] = self._cells(rng[inside], azimuth)
             self._tables = tables
         return self._tables
 
     def shifted_matrices(self, points: np.ndarray) -> np.ndarray:
-        """(2 * len(shifts_m), num_rings, num_sectors) float32: the max-height image around the
-        virtual origins (+s, 0), (-s, 0) for each s of shifts_m, drawn from the points' 0.5 m
-        max-height grid (cell centres binned like points, through `_shift_tables`)."""
+        """(num_matrices - 1, num_rings, num_sectors) float32: the max-height image around each
+        virtual origin (`origins_m[1:]`), drawn from the points' 0.5 m max-height grid (cell
+        centres binned like points, through `_shift_tables`)."""
         return self._shifted_matrices(_columns(points))
 
     def _shifted_matrices(self, xyz: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
         """`shifted_matrices` of the points' columns xyz (`_columns`)."""
-        cell, reach = self._GRID_CELL_M, self.max_range + max(self.shifts_m)
+        cell, reach = self._GRID_CELL_M, self._reach
         x, y, z = xyz
         keep = np.isfinite(z) & (np.abs(x) < reach) & (np.abs(y) < reach)  # NaN compares False
-        out = np.zeros((2 * len(self.shifts_m), self.num_rings * self.num_sectors), dtype=np.float64)
+        out = np.zeros((self.num_matrices - 1, self.num_rings * self.num_sectors), dtype=np.float64)
         if int(np.count_nonzero(keep)) < self.min_points:
             return out.reshape(-1, self.num_rings, self.num_sectors).astype(np.float32)
         side = int(np.ceil(2 * reach / cell))
@@ -172,7 +187,7 @@ class ScanContext:
         harmonics = np.abs(np.fft.rfft(sc, axis=1))[:, 1 : 1 + self.num_harmonics] / self.num_sectors
         vector = np.concatenate([ring_key, harmonics.ravel()]).astype(np.float32)
         extra = sc
-        if self.shifts_m:
+        if self.num_matrices > 1:
             extra = np.concatenate([sc[None], self._shifted_matrices(xyz)])
         return Description(vector=vector, key=ring_key.astype(np.float32), extra=extra)
 
@@ -199,16 +214,18 @@ class ScanContext:
 
     def _origin_distances(self, query: Description, match: Description, own: bool = False) -> tuple[np.ndarray, float]:
         """((num_sectors,) column distances of the query's own matrix against the match's best
-        origin, each virtual one at shift_cost per metre (own: the match's own origin only); that
-        origin's x along the match's heading, m, 0 for its own)."""
+        origin, each virtual one at shift_cost per metre from the sensor (own: the match's own
+        origin only); that origin's x along the match's heading, m: 0 for its own and for one
+        across the heading). A stack saved with fewer origins (no lateral ones, an older session)
+        holds the first of `origins_m`, in their order."""
         q, m = np.asarray(query.extra), np.asarray(match.extra)
         d = self.column_distances(q if q.ndim == 2 else q[0], m if m.ndim == 2 or not own else m[0])
         if d.ndim == 1:
             return d, 0.0
-        offsets = self.offsets_m if len(d) == self.num_matrices else np.zeros(len(d))
-        d = d + self.shift_cost * np.abs(offsets)[:, None]
+        origins = self.origins_m[:len(d)] if len(d) <= self.num_matrices else np.zeros((len(d), 2))
+        d = d + self.shift_cost * np.hypot(origins[:, 0], origins[:, 1])[:, None]
         best = int(np.argmin(d.min(axis=1)))
-        return d[best], float(offsets[best])
+        return d[best], float(origins[best, 0])
 
     def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float]:
         """(distance in [0, 2], yaw) with yaw the heading of the query sensor in the match sensor frame.
@@ -216,14 +233,15 @@ class ScanContext:
         A point at azimuth a in the match frame appears at a - yaw in the query frame, so query
         column j - k lines up with match column j for k = yaw / sector_width. yaw is in radians,
         wrapped to (-pi, pi], resolution one sector width. own: against the match's own origin
-        only, not its shifted ones (see `shifts_m`).
+        only, not its virtual ones (see `shifts_m`, `lateral_m`).
         """
         return self._best_turn(self._origin_distances(query, match, own)[0])
 
     def distance_along(self, query: Description, match: Description) -> tuple[float, float, float]:
         """(distance, yaw) as `distance` gives them, and where along the match's heading (x of its
-        sensor frame, m) the query looks best from: the virtual origin the distance took, 0 for
-        the match's own. One comparison for all three (the SLAM loop closer needs the origin)."""
+        sensor frame, m) the query looks best from: the x of the origin the distance took, 0 for
+        the match's own and for one across the heading (`origins_m`). One comparison for all three
+        (the SLAM loop closer needs the origin)."""
         d, offset = self._origin_distances(query, match)
         return (*self._best_turn(d), offset)
 
