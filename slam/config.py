@@ -290,9 +290,10 @@ class LoopClosureConfig(Section):
                                       "verified (hdl_graph_slam's accum_distance_thresh): a revisit gets a loop every "
                                       "this many metres instead of every keyframe (2 m), for half the ICP; 0: verify "
                                       "every keyframe")
-    min_loop_spacing_turn_deg: float = Field(30.0, gt=0, description="... except a candidate whose heading relative "
+    min_loop_spacing_turn_deg: float = Field(15.0, gt=0, description="... except a candidate whose heading relative "
                                              "to its match differs this much (deg) from that loop's: through a "
-                                             "junction the earlier drive crossed, it sees the place from another side")
+                                             "junction the earlier drive crossed, or on a curve into a street driven "
+                                             "before, it sees the place from another side")
 
 
 class VerificationConfig(Section):
