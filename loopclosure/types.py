@@ -34,7 +34,8 @@ class LoopCandidate:
     yaw: estimated heading of the query sensor in the match sensor frame, radians, or None
         when the descriptor does not estimate it.
     offset_m: where along the match's heading (x of its sensor frame, m) the descriptor saw the
-        query best from, for descriptors with virtual origins (`distance_along`); 0: its own.
+        query best from, for descriptors with virtual origins (`distance_along`); 0: its own origin,
+        or one across its heading.
     """
 
     query: int
