@@ -49,8 +49,7 @@ class PseMatchScanContext:
     key: the retrieval key, one of KEYS; bev_weight: the weight of the bird's-eye-view check in
     `rescore` (0: off); sc_shifts_m, sc_lateral_m, sc_shift_cost: Scan Context's virtual origins
     along and across the heading and their cost per metre (its `shifts_m`, `lateral_m`,
-    `shift_cost`; empty: none). See the module
-    docstring."""
+    `shift_cost`; empty: none). See the module docstring."""
 
     name = "pse-match-sc"
     default_max_distance = 1.0  # both parts divided by their own thresholds (the ranking's distance)
@@ -133,7 +132,7 @@ class PseMatchScanContext:
         match's own origin only, not its shifted ones (the origin is then 0)."""
         (qp, qs), (mp, ms) = self._parts(query), self._parts(match)
         d_pse, yaw_pse = self.pse.distance(qp, mp)
-        d_sc, yaw_sc, offset = (*self.sc.distance(qs, ms, own=True), 0.0) if own else self.sc.distance_along(qs, ms)
+        d_sc, yaw_sc, offset = self.sc.distance_along(qs, ms, own)
         return (d_pse / self.pse.default_max_distance, d_sc / self.sc.default_max_distance,
                 yaw_pse if yaw_pse is not None else yaw_sc, offset)
 
@@ -141,11 +140,6 @@ class PseMatchScanContext:
     def shifts_m(self) -> tuple[float, ...]:
         """Scan Context's virtual origins along the heading (`sc_shifts_m`)."""
         return self.sc.shifts_m
-
-    @property
-    def lateral_m(self) -> tuple[float, ...]:
-        """Scan Context's virtual origins across the heading (`sc_lateral_m`)."""
-        return self.sc.lateral_m
 
     def distance(self, query: Description, match: Description, own: bool = False) -> tuple[float, float | None]:
         """The re-ranking distance and the yaw (`part_distances`, own as there)."""

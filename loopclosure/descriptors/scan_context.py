@@ -235,20 +235,16 @@ class ScanContext:
         wrapped to (-pi, pi], resolution one sector width. own: against the match's own origin
         only, not its virtual ones (see `shifts_m`, `lateral_m`).
         """
-        return self._best_turn(self._origin_distances(query, match, own)[0])
+        return self.distance_along(query, match, own)[:2]
 
-    def distance_along(self, query: Description, match: Description) -> tuple[float, float, float]:
+    def distance_along(self, query: Description, match: Description, own: bool = False) -> tuple[float, float, float]:
         """(distance, yaw) as `distance` gives them, and where along the match's heading (x of its
         sensor frame, m) the query looks best from: the x of the origin the distance took, 0 for
         the match's own and for one across the heading (`origins_m`). One comparison for all three
-        (the SLAM loop closer needs the origin)."""
-        d, offset = self._origin_distances(query, match)
-        return (*self._best_turn(d), offset)
-
-    def _best_turn(self, d: np.ndarray) -> tuple[float, float]:
-        """(distance, yaw) of the best column shift of (num_sectors,) column distances."""
+        (the SLAM loop closer needs the origin); own as in `distance` (the origin is then 0)."""
+        d, offset = self._origin_distances(query, match, own)
         k = int(np.argmin(d))
-        return float(d[k]), float(np.angle(np.exp(1j * k * self.sector_width)))
+        return float(d[k]), float(np.angle(np.exp(1j * k * self.sector_width))), offset
 
 
 def _columns(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

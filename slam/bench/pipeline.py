@@ -76,13 +76,13 @@ def instrumented(pipeline: SlamPipeline, timer: FrameTimer):
     if closer is not None:
         closer.timer = timer
         desc = closer.descriptor
-        parts = [desc, getattr(desc, "pse", None), getattr(desc, "sc", None)]  # pse-match-sc: its two parts
-        for part in (p for p in parts if p is not None):
+        pse, sc = getattr(desc, "pse", None), getattr(desc, "sc", None)  # pse-match-sc's two parts
+        for part in (p for p in (desc, pse) if p is not None):
             for method, stage in (("attributes", "semantics"), ("describe_grids", "network")):
                 if hasattr(part, method):
                     setattr(part, method, _timed(getattr(part, method), timer, stage))
-        if parts[2] is not None:
-            parts[2].describe = _timed(parts[2].describe, timer, "scan_context")
+        if sc is not None:
+            sc.describe = _timed(sc.describe, timer, "scan_context")
         pse_match_module.spherical_projection = _timed(saved_projection, timer, "projection")
     try:
         yield
